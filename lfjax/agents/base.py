@@ -1,0 +1,58 @@
+"""The agent record every agent fills in, so the harness treats all alike."""
+
+from __future__ import annotations
+
+from typing import Any, Callable, NamedTuple
+
+import jax
+import optax
+
+
+class UpdateMetrics(NamedTuple):
+    loss: jax.Array  # [C] per-cell loss (C = 1 for backprop agents)
+    q_mean: jax.Array  # [C] mean Q of the taken actions
+
+
+class Agent(NamedTuple):
+    """A small record of pure functions (unbatched where natural).
+
+    ``act(params, ctx, obs[D]) -> (q [C, A], ctx')`` is one env at one step;
+    ``update(params, target_params, opt_state, batch)`` is one gradient step
+    on a sampled ``Transition`` with leaves ``[B, S, ...]``.
+    """
+
+    name: str
+    num_cells: int  # Q heads: cells for LF/AD, 1 for DQN
+    num_actions: int
+    init: Callable[[jax.Array], Any]
+    init_context: Callable[[], Any]  # one env's zero context (a pytree; () if none)
+    act: Callable[..., tuple[jax.Array, Any]]
+    init_opt: Callable[[Any], Any]
+    update: Callable[..., tuple[Any, Any, UpdateMetrics]]
+    context_shape: tuple[int, ...] | None  # what the replay stores with context=stored
+    seq_len: int  # S of a sampled window
+    num_params: int  # trainable parameters (padding excluded)
+
+
+def make_optimizer(cfg) -> optax.GradientTransformation:
+    chain = []
+    if cfg.max_grad_norm > 0:
+        chain.append(optax.clip_by_global_norm(cfg.max_grad_norm))
+    if cfg.optimizer == "adam":
+        chain.append(optax.adam(cfg.lr, b1=cfg.adam_b1, b2=cfg.adam_b2, eps=cfg.adam_eps))
+    else:
+        # eps outside the sqrt, as in PyTorch's RMSprop (the MinAtar paper's).
+        chain.append(
+            optax.rmsprop(
+                cfg.lr,
+                decay=cfg.rms_decay,
+                eps=cfg.rms_eps,
+                centered=cfg.rms_centered,
+                eps_in_sqrt=False,
+            )
+        )
+    return optax.chain(*chain)
+
+
+def count_params(tree) -> int:
+    return int(sum(x.size for x in jax.tree.leaves(tree)))

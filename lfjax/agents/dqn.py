@@ -1,0 +1,115 @@
+"""Backprop baselines in the same harness: an MLP DQN and the MinAtar paper's DQN."""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from lfjax import losses
+from lfjax.agents.base import Agent, UpdateMetrics, count_params, make_optimizer
+from lfjax.replay import Transition
+
+
+class MLP(nn.Module):
+    widths: Sequence[int]
+    num_actions: int
+
+    @nn.compact
+    def __call__(self, x):
+        for w in self.widths:
+            x = nn.relu(nn.Dense(w)(x))
+        return nn.Dense(self.num_actions)(x)
+
+
+class MinAtarQNet(nn.Module):
+    """Young & Tian (2019): conv 16x3x3 stride 1 (valid), dense 128, linear out."""
+
+    obs_shape: tuple[int, ...]
+    num_actions: int
+
+    @nn.compact
+    def __call__(self, x):
+        x = x.reshape(x.shape[:-1] + tuple(self.obs_shape))
+        x = nn.relu(nn.Conv(16, (3, 3), strides=1, padding="VALID")(x))
+        x = x.reshape(x.shape[:-3] + (-1,))
+        x = nn.relu(nn.Dense(128)(x))
+        return nn.Dense(self.num_actions)(x)
+
+
+def mlp_num_params(obs_dim: int, widths: Sequence[int], num_actions: int) -> int:
+    dims = [obs_dim, *widths, num_actions]
+    return sum(a * b + b for a, b in zip(dims[:-1], dims[1:]))
+
+
+def matched_widths(target: int, obs_dim: int, num_actions: int, shape: Sequence[int]) -> tuple[int, ...]:
+    """Scale ``shape`` so the MLP has about ``target`` parameters."""
+    lo, hi = 1e-3, 100.0
+    for _ in range(60):
+        s = (lo * hi) ** 0.5
+        widths = tuple(max(1, round(s * w)) for w in shape)
+        if mlp_num_params(obs_dim, widths, num_actions) < target:
+            lo = s
+        else:
+            hi = s
+    cands = [tuple(max(1, round(f * w)) for w in shape) for f in (lo, hi)]
+    return min(cands, key=lambda ws: abs(mlp_num_params(obs_dim, ws, num_actions) - target))
+
+
+def make_dqn_agent(cfg, obs_dim: int, obs_shape: tuple[int, ...], num_actions: int, lf_params: int) -> Agent:
+    if cfg.agent == "dqn_minatar":
+        if len(obs_shape) != 3:
+            from lfjax.config import ConfigError
+
+            raise ConfigError(f"agent=dqn_minatar needs an image observation (MinAtar); env={cfg.env} has shape {obs_shape}")
+        net = MinAtarQNet(obs_shape=tuple(obs_shape), num_actions=num_actions)
+    else:
+        widths = cfg.dqn_layers or matched_widths(lf_params, obs_dim, num_actions, cfg.layers)
+        net = MLP(widths=tuple(widths), num_actions=num_actions)
+    opt = make_optimizer(cfg)
+
+    def init(key):
+        return net.init(key, jnp.zeros((obs_dim,), jnp.float32))
+
+    def act(params, ctx, obs):
+        return net.apply(params, obs)[None], ctx
+
+    def update(params, target_params, opt_state, batch: Transition):
+        x_tm1 = batch.obs[:, -1].astype(jnp.float32)
+        x_t = batch.next_obs[:, -1].astype(jnp.float32)
+        a_tm1 = batch.action[:, -1]
+        r_t = batch.reward[:, -1]
+        discount_t = losses.discount(cfg.gamma, batch.terminated[:, -1])
+        q_t_value = net.apply(target_params, x_t)
+        if cfg.double_q:
+            y = jax.vmap(losses.double_q_target)(r_t, discount_t, q_t_value, net.apply(params, x_t))
+        else:
+            y = jax.vmap(losses.q_learning_target)(r_t, discount_t, q_t_value)
+
+        def loss_fn(p):
+            q_tm1 = net.apply(p, x_tm1)
+            td = jax.vmap(losses.td_error)(q_tm1, a_tm1, y)
+            q_taken = jnp.take_along_axis(q_tm1, a_tm1[:, None], axis=1)[:, 0]
+            return jnp.mean(losses.td_loss(td, cfg.loss)), jnp.mean(q_taken)
+
+        (loss, q_mean), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)
+        updates, opt_state = opt.update(grads, opt_state, params)
+        params = jax.tree.map(lambda p, d: p + d, params, updates)
+        return params, opt_state, UpdateMetrics(loss=loss[None], q_mean=q_mean[None])
+
+    n = count_params(jax.eval_shape(init, jax.random.key(0)))
+    return Agent(
+        name=cfg.agent,
+        num_cells=1,
+        num_actions=num_actions,
+        init=init,
+        init_context=lambda: (),
+        act=act,
+        init_opt=opt.init,
+        update=update,
+        context_shape=None,
+        seq_len=1,
+        num_params=n,
+    )

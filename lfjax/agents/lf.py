@@ -1,0 +1,186 @@
+"""Local-Forward (LF) and Artificial Dopamine (AD) agents.
+
+Both are a stack of cells trained by per-cell TD losses; they differ only in
+the cell (:class:`lfjax.cells.CellSpec`) and the input wiring
+(:class:`lfjax.network.NetSpec`), chosen by config before tracing.
+
+The update (DESIGN 1.3, 1.4):
+
+1. one forward pass of the online stack over s_t gives every cell's input
+   ``u [B, L, D_in]`` (constants: they carry no gradient);
+2. every cell's own TD target from its own prediction of s_{t+1} under its
+   own target parameters (double Q optional) ``y [B, L]``;
+3. the L local losses are independent functions of L disjoint parameter
+   slices, so one ``jax.vmap(jax.value_and_grad(cell_loss))`` over the layer
+   axis gives all L gradients at once; the optimiser is vmapped too, so
+   nothing (not even global-norm clipping) couples the cells.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+
+from lfjax import losses
+from lfjax.agents.base import Agent, UpdateMetrics, make_optimizer
+from lfjax.cells import CellSpec, cell_apply, init_cell
+from lfjax.network import Context, NetSpec, burn_in, init_network, network_step, out_masks, zero_context
+from lfjax.replay import Transition
+
+
+def net_spec(cfg, obs_dim: int, num_actions: int) -> NetSpec:
+    return NetSpec(
+        widths=tuple(cfg.layers),
+        obs_dim=obs_dim,
+        cell=CellSpec(
+            num_actions=num_actions,
+            attention=cfg.attention,
+            layer_norm=cfg.layer_norm,
+            num_heads=cfg.num_heads,
+        ),
+        forward=cfg.forward_connections,
+        input_skip=cfg.input_skip,
+        recurrent=cfg.recurrent,
+    )
+
+
+def num_params(spec: NetSpec) -> int:
+    """Trainable parameters of the unpadded cells."""
+    total = 0
+    for l, w in enumerate(spec.widths):
+        shapes = jax.eval_shape(partial(init_cell, d_in=spec.input_dim(l), width=w, spec=spec.cell), jax.random.key(0))
+        total += sum(int(jnp.prod(jnp.array(s.shape))) for s in jax.tree.leaves(shapes))
+    return total
+
+
+# ---------------------------------------------------------------------------
+# Pieces of the update (pure, batched over B)
+# ---------------------------------------------------------------------------
+
+
+def sampled_context(params, spec: NetSpec, batch: Transition, mode: str) -> Context:
+    """h_{t-1} for the last step of each sampled window: ``[B, L, W_max]``."""
+    if mode == "stored":
+        h = batch.context[:, -1].astype(jnp.float32)
+    else:
+        obs = batch.obs[:, :-1].astype(jnp.float32)
+        h = jax.vmap(burn_in, in_axes=(None, None, 0, 0))(params, spec, obs, batch.is_first[:, :-1]).h
+    # A window's last step may start an episode: its context is zero.
+    return Context(h=jnp.where(batch.is_first[:, -1, None, None], 0.0, h))
+
+
+def cell_targets(params, target_params, spec: NetSpec, ctx_t: Context, batch: Transition, gamma: float, double_q: bool):
+    """Every cell's TD target ``y [B, L]`` from its own prediction of s_{t+1}.
+
+    ``ctx_t`` is the online h_t (the context s_{t+1} is seen in).
+    """
+    step = jax.vmap(network_step, in_axes=(None, None, 0, 0))
+    x_t1 = batch.next_obs[:, -1].astype(jnp.float32)
+    r_t = batch.reward[:, -1]
+    discount_t = losses.discount(gamma, batch.terminated[:, -1])
+    q_t_value = step(target_params, spec, ctx_t, x_t1).q  # [B, L, A]
+    if double_q:
+        q_t_sel = step(params, spec, ctx_t, x_t1).q
+        per_cell = jax.vmap(losses.double_q_target, in_axes=(None, None, 0, 0))
+        y = jax.vmap(per_cell)(r_t, discount_t, q_t_value, q_t_sel)
+    else:
+        per_cell = jax.vmap(losses.q_learning_target, in_axes=(None, None, 0))
+        y = jax.vmap(per_cell)(r_t, discount_t, q_t_value)
+    return jax.lax.stop_gradient(y)
+
+
+def cell_loss(p_l, u_l, a_tm1, y_l, mask_l, cell: CellSpec, loss_kind: str):
+    """Cell l's local loss: ``u_l [B, D_in]``, ``a_tm1 [B]``, ``y_l [B]``, ``mask_l [W]``."""
+    q_tm1 = jax.vmap(lambda u: cell_apply(p_l, u, cell, mask_l)[1])(u_l)  # [B, A]
+    td = jax.vmap(losses.td_error)(q_tm1, a_tm1, y_l)
+    q_taken = jnp.take_along_axis(q_tm1, a_tm1[:, None], axis=1)[:, 0]
+    return jnp.mean(losses.td_loss(td, loss_kind)), jnp.mean(q_taken)
+
+
+def local_grads(params, spec: NetSpec, u, a_tm1, y, loss_kind: str):
+    """All L local gradients in one vmap over the layer axis.
+
+    ``u [B, L, D_in]``, ``y [B, L]`` -> grads (like ``params``), loss [L], q_mean [L].
+    """
+    fn = jax.value_and_grad(partial(cell_loss, cell=spec.cell, loss_kind=loss_kind), has_aux=True)
+    (loss, q_mean), grads = jax.vmap(fn, in_axes=(0, 1, None, 1, 0))(params, u, a_tm1, y, jnp.asarray(out_masks(spec)))
+    return grads, loss, q_mean
+
+
+def local_grads_looped(params, spec: NetSpec, u, a_tm1, y, loss_kind: str):
+    """The same as :func:`local_grads`, one cell at a time (tests, benchmarks)."""
+    fn = jax.value_and_grad(partial(cell_loss, cell=spec.cell, loss_kind=loss_kind), has_aux=True)
+    masks = jnp.asarray(out_masks(spec))
+    outs = [fn(jax.tree.map(lambda x, l=l: x[l], params), u[:, l], a_tm1, y[:, l], masks[l]) for l in range(spec.num_cells)]
+    grads = jax.tree.map(lambda *g: jnp.stack(g), *[g for _, g in outs])
+    loss = jnp.stack([lq[0] for lq, _ in outs])
+    q_mean = jnp.stack([lq[1] for lq, _ in outs])
+    return grads, loss, q_mean
+
+
+def prepare(params, target_params, spec: NetSpec, batch: Transition, gamma: float, double_q: bool, mode: str):
+    """Inputs and targets of every cell for a sampled batch: ``u [B,L,D_in]``, ``a [B]``, ``y [B,L]``."""
+    ctx = sampled_context(params, spec, batch, mode)
+    x_t = batch.obs[:, -1].astype(jnp.float32)
+    out_t = jax.vmap(network_step, in_axes=(None, None, 0, 0))(params, spec, ctx, x_t)
+    ctx_t = Context(h=jax.lax.stop_gradient(out_t.h))
+    y = cell_targets(params, target_params, spec, ctx_t, batch, gamma, double_q)
+    return jax.lax.stop_gradient(out_t.u), batch.action[:, -1], y
+
+
+def network_losses(params, target_params, spec: NetSpec, batch: Transition, gamma: float, double_q: bool, mode: str, loss_kind: str):
+    """Every cell's loss ``[L]`` computed straight through the network.
+
+    The reference semantics for tests: its Jacobian w.r.t. ``params`` must be
+    block diagonal (no error crosses cells) and its diagonal blocks must equal
+    :func:`local_grads`.
+    """
+    ctx = sampled_context(params, spec, batch, mode)
+    x_t = batch.obs[:, -1].astype(jnp.float32)
+    out_t = jax.vmap(network_step, in_axes=(None, None, 0, 0))(params, spec, ctx, x_t)
+    y = cell_targets(params, target_params, spec, Context(h=jax.lax.stop_gradient(out_t.h)), batch, gamma, double_q)
+    a = batch.action[:, -1]
+
+    def one(q_l, y_l):
+        td = jax.vmap(losses.td_error)(q_l, a, y_l)
+        return jnp.mean(losses.td_loss(td, loss_kind))
+
+    return jax.vmap(one, in_axes=(1, 1))(out_t.q, y)
+
+
+# ---------------------------------------------------------------------------
+# The agent
+# ---------------------------------------------------------------------------
+
+
+def make_lf_agent(cfg, obs_dim: int, num_actions: int) -> Agent:
+    spec = net_spec(cfg, obs_dim, num_actions)
+    opt = make_optimizer(cfg)
+    mode = cfg.context
+
+    def act(params, ctx: Context, obs):
+        out = network_step(params, spec, ctx, obs)
+        return out.q, Context(h=out.h)
+
+    def update(params, target_params, opt_state, batch: Transition):
+        u, a, y = prepare(params, target_params, spec, batch, cfg.gamma, cfg.double_q, mode)
+        grads, loss, q_mean = local_grads(params, spec, u, a, y, cfg.loss)
+        updates, opt_state = jax.vmap(opt.update)(grads, opt_state, params)
+        params = jax.tree.map(lambda p, d: p + d, params, updates)
+        return params, opt_state, UpdateMetrics(loss=loss, q_mean=q_mean)
+
+    return Agent(
+        name=cfg.agent,
+        num_cells=spec.num_cells,
+        num_actions=num_actions,
+        init=lambda key: init_network(key, spec),
+        init_context=lambda: zero_context(spec),
+        act=act,
+        init_opt=jax.vmap(opt.init),
+        update=update,
+        context_shape=(spec.num_cells, spec.w_max) if mode == "stored" else None,
+        seq_len=1 if mode == "stored" else cfg.context_len + 1,
+        num_params=num_params(spec),
+    )

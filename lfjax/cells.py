@@ -1,0 +1,144 @@
+"""LF and AD cells as pure functions (DESIGN 1.1, 1.2).
+
+One cell, unbatched: ``u [D_in] -> (h [W], q [A])``. Batch with ``jax.vmap``.
+
+Parameters may be *padded*: a network stacks its cells with a leading layer
+axis, so every cell's arrays take the widest shapes (``D_in_max``,
+``W_max``). Padding stays inert because (a) padded input entries are zero,
+so their weight rows get zero gradient, and (b) ``out_mask`` zeroes the
+padded hidden units after the nonlinearity (and the masked LayerNorm and
+row standardisation ignore them), so their columns get zero gradient too.
+Adam turns a zero gradient into a zero update, so padding stays zero.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import chex
+import jax
+import jax.numpy as jnp
+
+LN_EPS = 1e-6  # DESIGN 1.2: LayerNorm epsilon
+STD_EPS = 1e-6  # DESIGN 1.2: row standardisation of the attention weights
+
+
+class CellSpec(NamedTuple):
+    """Static (hashable) description of a cell's computation."""
+
+    num_actions: int
+    attention: str = "lf"  # "lf": tanh(W_q^a h + b_a); "ad": heads from u
+    layer_norm: bool = False
+    num_heads: int = 8
+
+
+# ---------------------------------------------------------------------------
+# init
+# ---------------------------------------------------------------------------
+
+
+def _lecun(key, shape, fan_in):
+    return jax.random.normal(key, shape, jnp.float32) * jnp.sqrt(1.0 / fan_in)
+
+
+def init_cell(key: jax.Array, d_in: int, width: int, spec: CellSpec) -> dict:
+    """Unpadded parameters of one cell reading ``d_in`` inputs, ``width`` units."""
+    k_in, k_a, k_b = jax.random.split(key, 3)
+    a = spec.num_actions
+    p = {
+        "w_in": _lecun(k_in, (d_in, width), d_in),
+        "b_in": jnp.zeros((width,), jnp.float32),
+    }
+    if spec.attention == "lf":
+        p["w_q"] = _lecun(k_a, (a, width, width), width)
+        p["b_q"] = jnp.zeros((a, width), jnp.float32)
+    else:
+        h = spec.num_heads
+        p["w_z1"] = _lecun(k_a, (d_in, h, width), d_in)
+        p["w_z2"] = _lecun(k_b, (d_in, h, a), d_in)
+    if spec.layer_norm:
+        p["ln_scale"] = jnp.ones((width,), jnp.float32)
+        p["ln_bias"] = jnp.zeros((width,), jnp.float32)
+    return p
+
+
+def pad_cell(p: dict, d_in_max: int, w_max: int) -> dict:
+    """Zero-pad one cell's arrays to the stack's widest shapes."""
+    d_in, w = p["w_in"].shape
+    dd, dw = d_in_max - d_in, w_max - w
+    out = {
+        "w_in": jnp.pad(p["w_in"], ((0, dd), (0, dw))),
+        "b_in": jnp.pad(p["b_in"], (0, dw)),
+    }
+    if "w_q" in p:
+        out["w_q"] = jnp.pad(p["w_q"], ((0, 0), (0, dw), (0, dw)))
+        out["b_q"] = jnp.pad(p["b_q"], ((0, 0), (0, dw)))
+    if "w_z1" in p:
+        out["w_z1"] = jnp.pad(p["w_z1"], ((0, dd), (0, 0), (0, dw)))
+        out["w_z2"] = jnp.pad(p["w_z2"], ((0, dd), (0, 0), (0, 0)))
+    if "ln_scale" in p:
+        out["ln_scale"] = jnp.pad(p["ln_scale"], (0, dw))
+        out["ln_bias"] = jnp.pad(p["ln_bias"], (0, dw))
+    return out
+
+
+# ---------------------------------------------------------------------------
+# apply
+# ---------------------------------------------------------------------------
+
+
+def _masked_moments(x: jax.Array, mask: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Mean and (biased) variance of ``x`` over its last axis where ``mask``."""
+    n = jnp.sum(mask)
+    mean = jnp.sum(x * mask, axis=-1, keepdims=True) / n
+    var = jnp.sum(jnp.square((x - mean) * mask), axis=-1, keepdims=True) / n
+    return mean, var
+
+
+def layer_norm(h: jax.Array, mask: jax.Array, scale: jax.Array, bias: jax.Array) -> jax.Array:
+    """LayerNorm over the valid units only (``mask`` 1 where a unit exists)."""
+    mean, var = _masked_moments(h, mask)
+    return (h - mean) * jax.lax.rsqrt(var + LN_EPS) * scale + bias
+
+
+def standardise_rows(w: jax.Array, mask: jax.Array) -> jax.Array:
+    """Each row of ``w [A, W]`` to zero mean, unit std over the valid units."""
+    mean, var = _masked_moments(w, mask)
+    return (w - mean) / (jnp.sqrt(var) + STD_EPS)
+
+
+def cell_apply(
+    p: dict, u: jax.Array, spec: CellSpec, out_mask: jax.Array | None = None
+) -> tuple[jax.Array, jax.Array]:
+    """One cell at one time step.
+
+    Args:
+      p: the cell's parameters (padded or not).
+      u: ``[D_in]`` the cell's input, already concatenated (and zero-padded).
+      spec: static cell description.
+      out_mask: ``[W]`` 1.0 for real units, 0.0 for padding; None = all real.
+
+    Returns:
+      h: ``[W]`` hidden activations; q: ``[A]`` this cell's Q-values.
+    """
+    d_in, width = p["w_in"].shape
+    chex.assert_shape(u, (d_in,))
+    mask = jnp.ones((width,), jnp.float32) if out_mask is None else out_mask
+    chex.assert_shape(mask, (width,))
+
+    h = jax.nn.relu(u @ p["w_in"] + p["b_in"])
+    if spec.layer_norm:
+        h = layer_norm(h, mask, p["ln_scale"], p["ln_bias"])
+    h = h * mask
+
+    if spec.attention == "lf":
+        # One tanh layer per action: w_a = tanh(W_q^a h + b_a); Q_a = <w_a, h>.
+        w = jnp.tanh(jnp.einsum("aij,j->ai", p["w_q"], h) + p["b_q"])
+    else:
+        # AD: per-head query/key from the cell input; W = z2^T z1 summed over heads.
+        z1 = jnp.einsum("d,dhw->hw", u, p["w_z1"])
+        z2 = jnp.einsum("d,dha->ha", u, p["w_z2"])
+        w = jnp.tanh(standardise_rows(jnp.einsum("ha,hw->aw", z2, z1), mask))
+    q = (w * mask) @ h
+    chex.assert_shape(q, (spec.num_actions,))
+    return h, q

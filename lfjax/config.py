@@ -1,0 +1,431 @@
+"""Typed, frozen run configuration: defaults, presets, ``key=value`` parsing.
+
+Every setting lives in :class:`Config`. Presets are overrides on top of the
+dataclass defaults, applied in this order::
+
+    dataclass defaults -> agent defaults -> preset(agent) -> user overrides
+
+so that a user override always wins and ``resolved_config.json`` says exactly
+what ran. The CLI calls :func:`parse_overrides` once; everything after works
+with a validated :class:`Config`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import types
+import typing
+from dataclasses import dataclass, field
+
+AGENTS = ("lf", "ad", "dqn", "dqn_minatar")
+PRESETS = ("cpu", "paper")
+CHOICES = {
+    "agent": AGENTS,
+    "preset": PRESETS,
+    "attention": ("lf", "ad"),
+    "act_on": ("top", "mean"),
+    "loss": ("mse", "huber"),
+    "optimizer": ("adam", "rmsprop"),
+    "context": ("stored", "burn_in"),
+}
+
+
+class ConfigError(ValueError):
+    """A bad setting. The message is one line, meant to be shown as is."""
+
+
+@dataclass(frozen=True)
+class Config:
+    # ---- what to run ------------------------------------------------------
+    env: str = "breakout"
+    agent: str = "lf"
+    preset: str = "cpu"
+    total_steps: int = 1_000_000  # env steps, summed over the vectorised envs
+    num_seeds: int = 1  # vmapped in one jit
+    seed: int = 0
+    out: str = ""  # empty: runs/<env>-<agent>-<time>/
+    overwrite: bool = False
+    # ---- environment protocol (DESIGN 2) -----------------------------------
+    sticky_prob: float = 0.1  # MinAtar's sticky actions; 0 = gymnax default
+    # 0: the protocol's own cap (none for MinAtar, except Freeway's 2500-step
+    # game clock; gym's limits for classic control). >0: cap at that many.
+    max_episode_steps: int = 0
+    num_envs: int = 16
+    # ---- network -----------------------------------------------------------
+    layers: tuple[int, ...] = (400, 200, 200)  # LF/AD cell widths, bottom first
+    forward_connections: bool = True  # cell l reads h_{t-1}^{l+1}
+    input_skip: bool = False  # AD: every cell above the first also reads x_t
+    recurrent: bool = False  # AD: cell l reads its own h_{t-1}^l
+    layer_norm: bool = False  # AD: h = LayerNorm(relu(W u + b))
+    attention: str = "lf"  # lf: tanh(W_q h); ad: 8-head weights from u
+    num_heads: int = 8
+    act_on: str = "top"  # which Q acts: the top cell's or the mean of cells
+    dqn_layers: tuple[int, ...] = ()  # empty: widths matched to the LF net
+    # ---- learning ----------------------------------------------------------
+    optimizer: str = "adam"
+    lr: float = 1e-4
+    adam_b1: float = 0.9
+    adam_b2: float = 0.999
+    adam_eps: float = 1e-8
+    rms_decay: float = 0.95
+    rms_eps: float = 0.01
+    rms_centered: bool = True
+    max_grad_norm: float = 0.0  # 0: no clipping (per cell for LF/AD)
+    loss: str = "mse"
+    double_q: bool = False
+    gamma: float = 0.99
+    batch_size: int = 32
+    buffer_size: int = 100_000  # transitions, over all envs
+    learning_starts: int = 5_000  # env steps before the first update
+    train_every: int = 1  # env steps per gradient update
+    target_update_every: int = 1_000  # env steps between hard target copies
+    eps_start: float = 1.0
+    eps_end: float = 0.01
+    eps_fraction: float = 0.1  # of total_steps, linear decay
+    context: str = "stored"  # how a sampled transition gets h_{t-1}
+    context_len: int = 10  # burn-in steps when context=burn_in
+    # ---- evaluation, logging, outputs -------------------------------------
+    eval_episodes: int = 32
+    eval_epsilon: float = 0.05
+    eval_max_steps: int = 20_000  # per-episode safety cap during evaluation
+    eval_per_cell: bool = True  # also evaluate each cell alone and means of cells 1..i
+    log_interval: int = 0  # env steps per metrics row; 0: total_steps/100
+    progress: bool = True
+    checkpoint_every: int = 0  # env steps; 0: only the final checkpoint
+    resume: str = ""
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2)
+
+
+# ---------------------------------------------------------------------------
+# Agent defaults and presets
+# ---------------------------------------------------------------------------
+
+AGENT_DEFAULTS: dict[str, dict] = {
+    "lf": dict(attention="lf", act_on="top"),
+    # DESIGN 1.2: the published cell, every change on.
+    "ad": dict(
+        attention="ad",
+        input_skip=True,
+        recurrent=True,
+        layer_norm=True,
+        act_on="mean",
+        double_q=True,
+        max_grad_norm=1.0,
+        adam_b2=0.99,
+    ),
+    "dqn": dict(act_on="top"),
+    "dqn_minatar": dict(
+        optimizer="rmsprop",
+        lr=2.5e-4,
+        batch_size=32,
+        buffer_size=100_000,
+        target_update_every=1_000,
+        train_every=1,
+        learning_starts=5_000,
+        eps_end=0.1,
+        num_envs=1,
+        loss="huber",  # smooth L1, as in the MinAtar paper's code
+    ),
+}
+
+# The cpu preset: what trains in minutes on a 2-core machine (README has the
+# measured return and time). Vectorised envs make acting cheap; one update of
+# a large batch every few env steps keeps the replay ratio near DQN's.
+_CPU_LF = dict(
+    total_steps=1_000_000,
+    num_envs=16,
+    layers=(256, 128, 128),
+    lr=3e-4,
+    batch_size=128,
+    train_every=4,
+    buffer_size=200_000,
+    learning_starts=20_000,
+    target_update_every=2_000,
+    eps_fraction=0.1,
+)
+
+PRESET_OVERRIDES: dict[tuple[str, str], dict] = {
+    ("lf", "cpu"): _CPU_LF,
+    ("ad", "cpu"): dict(_CPU_LF, layers=(128, 96, 96)),
+    ("dqn", "cpu"): _CPU_LF,
+    ("dqn_minatar", "cpu"): dict(total_steps=1_000_000, eps_fraction=0.1),
+    # Paper settings (DESIGN 1.1-1.3). LF: the ICLR network and 5M steps.
+    ("lf", "paper"): dict(
+        total_steps=5_000_000,
+        num_envs=1,
+        layers=(400, 200, 200),
+        lr=1e-4,
+        batch_size=32,
+        train_every=4,
+        buffer_size=1_000_000,
+        learning_starts=50_000,
+        target_update_every=1_000,
+        context="burn_in",
+    ),
+    # The AD reference's released training script.
+    ("ad", "paper"): dict(
+        total_steps=4_000_000,
+        num_envs=1,
+        layers=(128, 96, 96),
+        lr=2.5e-4,
+        batch_size=512,
+        train_every=2,
+        buffer_size=4_000_000,
+        learning_starts=50_000,
+        target_update_every=1_000,
+        eps_end=0.01,
+        eps_fraction=0.1,
+        context="burn_in",
+        context_len=10,
+    ),
+    ("dqn", "paper"): dict(
+        total_steps=5_000_000,
+        num_envs=1,
+        layers=(400, 200, 200),
+        lr=1e-4,
+        batch_size=32,
+        train_every=4,
+        buffer_size=1_000_000,
+        learning_starts=50_000,
+        target_update_every=1_000,
+    ),
+    # The MinAtar paper: 5M frames, epsilon over the first 100k frames.
+    ("dqn_minatar", "paper"): dict(total_steps=5_000_000, eps_fraction=0.02),
+}
+
+
+# ---------------------------------------------------------------------------
+# Parsing and validation
+# ---------------------------------------------------------------------------
+
+_FIELDS = {f.name: f for f in dataclasses.fields(Config)}
+_TYPES = typing.get_type_hints(Config)
+
+
+def _parse_bool(key: str, raw: str) -> bool:
+    low = raw.strip().lower()
+    if low in ("true", "1", "yes", "on"):
+        return True
+    if low in ("false", "0", "no", "off"):
+        return False
+    raise ConfigError(f"{key}={raw!r}: expected a boolean (true or false)")
+
+
+def _parse_int(key: str, raw: str) -> int:
+    text = raw.strip().replace("_", "")
+    try:
+        return int(text)
+    except ValueError:
+        pass
+    try:
+        value = float(text)  # accept 1e6
+    except ValueError:
+        raise ConfigError(f"{key}={raw!r}: expected an integer") from None
+    if not math.isfinite(value) or value != int(value):
+        raise ConfigError(f"{key}={raw!r}: expected an integer")
+    return int(value)
+
+
+def _parse_float(key: str, raw: str) -> float:
+    try:
+        value = float(raw.strip())
+    except ValueError:
+        raise ConfigError(f"{key}={raw!r}: expected a number") from None
+    if not math.isfinite(value):
+        raise ConfigError(f"{key}={raw!r}: expected a finite number")
+    return value
+
+
+def _parse_int_tuple(key: str, raw: str) -> tuple[int, ...]:
+    text = raw.strip().strip("[]()").strip()
+    if not text:
+        return ()
+    return tuple(_parse_int(key, part) for part in text.split(","))
+
+
+def _parse_value(key: str, raw):
+    if not isinstance(raw, str):
+        return raw
+    typ = _TYPES[key]
+    if typ is bool:
+        return _parse_bool(key, raw)
+    if typ is int:
+        return _parse_int(key, raw)
+    if typ is float:
+        return _parse_float(key, raw)
+    if typing.get_origin(typ) is tuple:
+        return _parse_int_tuple(key, raw)
+    if typ is str or (isinstance(typ, types.UnionType)):
+        return raw
+    raise AssertionError(f"no parser for {key}: {typ}")  # a bug, not user input
+
+
+def _unknown_key(key: str) -> ConfigError:
+    import difflib
+
+    close = difflib.get_close_matches(key, _FIELDS, n=1)
+    hint = f" (did you mean {close[0]}?)" if close else ""
+    return ConfigError(
+        f"unknown key {key!r}{hint}; accepted keys: {', '.join(sorted(_FIELDS))}"
+    )
+
+
+def parse_overrides(args: list[str]) -> dict:
+    """``["env=breakout", "lr=1e-4"]`` -> ``{"env": "breakout", "lr": 1e-4}``."""
+    out: dict = {}
+    for arg in args:
+        if "=" not in arg:
+            raise ConfigError(
+                f"argument {arg!r} is not key=value (e.g. env=breakout total_steps=20000)"
+            )
+        key, raw = arg.split("=", 1)
+        key = key.strip()
+        if key not in _FIELDS:
+            raise _unknown_key(key)
+        out[key] = _parse_value(key, raw)
+    return out
+
+
+def make_config(overrides: dict | None = None, **kwargs) -> Config:
+    """Resolve defaults, agent defaults, preset, then ``overrides``; validate."""
+    user = dict(overrides or {}, **kwargs)
+    for key in user:
+        if key not in _FIELDS:
+            raise _unknown_key(key)
+    user = {k: _parse_value(k, v) for k, v in user.items()}
+    agent = user.get("agent", Config.agent)
+    preset = user.get("preset", Config.preset)
+    _check_choice("agent", agent)
+    _check_choice("preset", preset)
+    values: dict = {}
+    values.update(AGENT_DEFAULTS[agent])
+    values.update(PRESET_OVERRIDES.get((agent, preset), {}))
+    values.update(user)
+    values["layers"] = tuple(values.get("layers", Config.layers))
+    values["dqn_layers"] = tuple(values.get("dqn_layers", Config.dqn_layers))
+    cfg = Config(**values)
+    validate(cfg)
+    return cfg
+
+
+def _check_choice(key: str, value) -> None:
+    if value not in CHOICES[key]:
+        raise ConfigError(
+            f"{key}={value!r} is not accepted; choose one of: {', '.join(CHOICES[key])}"
+        )
+
+
+def _check(cond: bool, msg: str) -> None:
+    if not cond:
+        raise ConfigError(msg)
+
+
+def validate(cfg: Config) -> None:
+    """Every check that can be made before tracing; raises :class:`ConfigError`."""
+    from lfjax import envs  # late: envs imports gymnax
+
+    for key in CHOICES:
+        _check_choice(key, getattr(cfg, key))
+    envs.resolve_env_name(cfg.env)  # raises ConfigError on unknown env
+    for key in (
+        "total_steps",
+        "num_seeds",
+        "num_envs",
+        "batch_size",
+        "buffer_size",
+        "train_every",
+        "target_update_every",
+        "eval_episodes",
+        "eval_max_steps",
+        "num_heads",
+        "context_len",
+    ):
+        _check(getattr(cfg, key) >= 1, f"{key}={getattr(cfg, key)}: must be >= 1")
+    for key in ("learning_starts", "max_episode_steps", "log_interval", "checkpoint_every"):
+        _check(getattr(cfg, key) >= 0, f"{key}={getattr(cfg, key)}: must be >= 0")
+    _check(0.0 <= cfg.gamma <= 1.0, f"gamma={cfg.gamma}: must be in [0, 1]")
+    _check(cfg.lr > 0, f"lr={cfg.lr}: must be > 0")
+    _check(0.0 <= cfg.sticky_prob <= 1.0, f"sticky_prob={cfg.sticky_prob}: must be in [0, 1]")
+    for key in ("eps_start", "eps_end", "eval_epsilon"):
+        v = getattr(cfg, key)
+        _check(0.0 <= v <= 1.0, f"{key}={v}: must be in [0, 1]")
+    _check(0.0 <= cfg.eps_fraction <= 1.0, f"eps_fraction={cfg.eps_fraction}: must be in [0, 1]")
+    _check(cfg.max_grad_norm >= 0, f"max_grad_norm={cfg.max_grad_norm}: must be >= 0 (0 = off)")
+    _check(len(cfg.layers) >= 1, "layers=[]: need at least one cell, e.g. layers=[400,200,200]")
+    _check(all(w >= 1 for w in cfg.layers), f"layers={list(cfg.layers)}: widths must be >= 1")
+    _check(
+        all(w >= 1 for w in cfg.dqn_layers),
+        f"dqn_layers={list(cfg.dqn_layers)}: widths must be >= 1 (or empty to match LF)",
+    )
+    _check(
+        cfg.batch_size <= cfg.buffer_size,
+        f"batch_size={cfg.batch_size} is larger than buffer_size={cfg.buffer_size}",
+    )
+    _check(
+        cfg.buffer_size >= cfg.num_envs * 2,
+        f"buffer_size={cfg.buffer_size}: must hold at least 2 steps of all "
+        f"num_envs={cfg.num_envs} envs",
+    )
+    k, u = divmod(cfg.train_every, cfg.num_envs), divmod(cfg.num_envs, cfg.train_every)
+    _check(
+        k[1] == 0 or u[1] == 0,
+        f"train_every={cfg.train_every} and num_envs={cfg.num_envs}: one must divide the other",
+    )
+    if cfg.context == "burn_in":
+        per_env = cfg.buffer_size // cfg.num_envs
+        _check(
+            per_env > cfg.context_len + 1,
+            f"context_len={cfg.context_len}: the buffer holds only {per_env} steps per env",
+        )
+
+
+@dataclass(frozen=True)
+class RunShape:
+    """The static loop structure derived from a config (Python ints only)."""
+
+    acts_per_block: int  # vectorised env steps per block
+    updates_per_block: int
+    block_steps: int  # env steps per block
+    blocks_per_chunk: int
+    chunk_steps: int
+    num_chunks: int
+    warmup_chunks: int  # chunks without updates (filling the replay)
+    total_steps: int  # what actually runs: num_chunks * chunk_steps
+    extra: dict = field(default_factory=dict)
+
+
+def run_shape(cfg: Config) -> RunShape:
+    acts = max(1, cfg.train_every // cfg.num_envs)
+    updates = max(1, cfg.num_envs // cfg.train_every)
+    block_steps = acts * cfg.num_envs
+    interval = cfg.log_interval or max(block_steps, cfg.total_steps // 100)
+    bpc = max(1, interval // block_steps)
+    chunk_steps = bpc * block_steps
+    num_chunks = max(1, cfg.total_steps // chunk_steps)
+    warmup = -(-cfg.learning_starts // chunk_steps)
+    # The first update needs batch_size transitions and, for burn-in, full sequences.
+    seq = cfg.context_len + 1 if cfg.context == "burn_in" else 1
+    need = max(cfg.batch_size, seq * cfg.num_envs)
+    warmup = max(warmup, -(-need // chunk_steps))
+    if warmup >= num_chunks:
+        raise ConfigError(
+            f"total_steps={cfg.total_steps}: must exceed learning_starts="
+            f"{cfg.learning_starts} by at least one log interval ({chunk_steps} env steps)"
+        )
+    return RunShape(
+        acts_per_block=acts,
+        updates_per_block=updates,
+        block_steps=block_steps,
+        blocks_per_chunk=bpc,
+        chunk_steps=chunk_steps,
+        num_chunks=num_chunks,
+        warmup_chunks=warmup,
+        total_steps=num_chunks * chunk_steps,
+    )

@@ -1,0 +1,111 @@
+"""Short env names -> gymnax environments under the chosen protocol.
+
+The default is the MinAtar protocol (DESIGN 2) so that returns compare with
+published numbers: sticky actions with probability 0.1 and no 1000-step
+episode cap (Freeway keeps its own 2500-step game clock). Observations are
+flattened; the step API is gymnax 1.0's ``obs, state, r, terminated,
+truncated, info`` with ``info["final_observation"]`` the pre-reset obs.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import gymnax
+import jax
+import jax.numpy as jnp
+from gymnax.wrappers import FlattenObservationWrapper, StickyActionWrapper
+
+from lfjax.config import ConfigError
+
+SHORT_NAMES = {
+    "breakout": "Breakout-MinAtar",
+    "asterix": "Asterix-MinAtar",
+    "freeway": "Freeway-MinAtar",
+    "space_invaders": "SpaceInvaders-MinAtar",
+    "seaquest": "Seaquest-MinAtar",
+    "cartpole": "CartPole-v1",
+    "acrobot": "Acrobot-v1",
+    "mountain_car": "MountainCar-v0",
+}
+_GYMNAX_IDS = {v: v for v in SHORT_NAMES.values()}
+# MinAtar has no episode cap; int32 time counters make this "never".
+_NO_CAP = 2**31 - 1
+_FREEWAY_CLOCK = 2500
+
+
+class EnvSpec(NamedTuple):
+    """A ready-to-step environment: gymnax env + params + static facts."""
+
+    name: str  # gymnax id
+    env: Any
+    params: Any
+    obs_shape: tuple[int, ...]  # unflattened (H, W, C) for MinAtar
+    obs_dim: int
+    num_actions: int
+    minatar: bool
+    obs_dtype: Any  # what the replay stores observations as
+
+
+def resolve_env_name(name: str) -> str:
+    if name in SHORT_NAMES:
+        return SHORT_NAMES[name]
+    if name in _GYMNAX_IDS:
+        return name
+    raise ConfigError(
+        f"env={name!r} is not accepted; choose one of: {', '.join(SHORT_NAMES)} "
+        f"(or a gymnax id: {', '.join(_GYMNAX_IDS)})"
+    )
+
+
+def make_env(name: str, sticky_prob: float = 0.1, max_episode_steps: int = 0) -> EnvSpec:
+    gid = resolve_env_name(name)
+    minatar = gid.endswith("-MinAtar")
+    base, params = gymnax.make(gid)
+    obs_shape = tuple(base.observation_space(params).shape)
+    if max_episode_steps > 0:
+        params = params.replace(max_steps_in_episode=max_episode_steps)
+    elif minatar:
+        cap = _FREEWAY_CLOCK if gid == "Freeway-MinAtar" else _NO_CAP
+        params = params.replace(max_steps_in_episode=cap)
+    env = base
+    if sticky_prob > 0:
+        env = StickyActionWrapper(env, sticky_action_prob=sticky_prob)
+    env = FlattenObservationWrapper(env)
+    obs_dim = 1
+    for d in obs_shape:
+        obs_dim *= d
+    return EnvSpec(
+        name=gid,
+        env=env,
+        params=params,
+        obs_shape=obs_shape,
+        obs_dim=obs_dim,
+        num_actions=int(base.num_actions),
+        minatar=minatar,
+        obs_dtype=jnp.uint8 if minatar else jnp.float32,
+    )
+
+
+def reset(spec: EnvSpec, key: jax.Array, num_envs: int):
+    """Vectorised reset: ``obs [E, D] float32``, batched env state."""
+    obs, state = jax.vmap(spec.env.reset, in_axes=(0, None))(
+        jax.random.split(key, num_envs), spec.params
+    )
+    return obs.astype(jnp.float32), state
+
+
+def step(spec: EnvSpec, key: jax.Array, state, action: jax.Array):
+    """Vectorised step of ``E`` envs; returns gymnax 1.0's six-tuple."""
+    num_envs = action.shape[0]
+    obs, state, reward, terminated, truncated, info = jax.vmap(
+        spec.env.step, in_axes=(0, 0, 0, None)
+    )(jax.random.split(key, num_envs), state, action, spec.params)
+    return (
+        obs.astype(jnp.float32),
+        state,
+        reward.astype(jnp.float32),
+        terminated.astype(bool),
+        truncated.astype(bool),
+        info["final_observation"].astype(jnp.float32),
+    )

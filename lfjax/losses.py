@@ -1,0 +1,49 @@
+"""TD targets and losses: small unbatched kernels (rlax style).
+
+Names are time-indexed: ``q_tm1`` are the Q-values of the state the action
+``a_tm1`` was taken in; ``r_t`` and ``discount_t`` come with the next state,
+whose Q-values are ``q_t``. ``discount_t = gamma * (1 - terminated_t)``: a
+truncated step still bootstraps.
+"""
+
+from __future__ import annotations
+
+import chex
+import jax
+import jax.numpy as jnp
+
+
+def discount(gamma: float, terminated_t: jax.Array) -> jax.Array:
+    """``gamma * (1 - terminated)``; never masks on ``done`` (truncation bootstraps)."""
+    return gamma * (1.0 - terminated_t.astype(jnp.float32))
+
+
+def q_learning_target(r_t: jax.Array, discount_t: jax.Array, q_t: jax.Array) -> jax.Array:
+    """``r_t + discount_t * max_a q_t[a]``; ``q_t [A]`` from the target net."""
+    chex.assert_rank([r_t, discount_t, q_t], [0, 0, 1])
+    return r_t + discount_t * jnp.max(q_t)
+
+
+def double_q_target(
+    r_t: jax.Array, discount_t: jax.Array, q_t_value: jax.Array, q_t_selector: jax.Array
+) -> jax.Array:
+    """``r_t + discount_t * q_t_value[argmax q_t_selector]`` (van Hasselt et al.)."""
+    chex.assert_rank([r_t, discount_t, q_t_value, q_t_selector], [0, 0, 1, 1])
+    chex.assert_equal_shape([q_t_value, q_t_selector])
+    return r_t + discount_t * q_t_value[jnp.argmax(q_t_selector)]
+
+
+def td_error(q_tm1: jax.Array, a_tm1: jax.Array, target_tm1: jax.Array) -> jax.Array:
+    """``target - q_tm1[a_tm1]`` with the target held constant."""
+    chex.assert_rank([q_tm1, a_tm1, target_tm1], [1, 0, 0])
+    return jax.lax.stop_gradient(target_tm1) - q_tm1[a_tm1]
+
+
+def td_loss(td: jax.Array, kind: str) -> jax.Array:
+    """Elementwise loss of a TD error: ``mse`` = td^2, ``huber`` = smooth L1 (delta 1)."""
+    if kind == "mse":
+        return jnp.square(td)
+    if kind == "huber":
+        abs_td = jnp.abs(td)
+        return jnp.where(abs_td <= 1.0, 0.5 * jnp.square(td), abs_td - 0.5)
+    raise ValueError(f"loss={kind!r}; accepted: mse, huber")

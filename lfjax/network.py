@@ -1,0 +1,151 @@
+"""A stack of L cells, one time step over it, and the recurrent context.
+
+Per-cell parameters are stacked with a leading layer axis ``[L, ...]``,
+padded to the widest cell (see :mod:`lfjax.cells`). Within one time step the
+pass is sequential (cell l needs h_t^{l-1}); across time, cell l reads cell
+l+1's activations from t-1 (forward connections). Every input a cell takes
+from another cell, or from the past, goes through ``stop_gradient``: no
+error signal crosses cells.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from lfjax.cells import CellSpec, cell_apply, init_cell, pad_cell
+
+
+class NetSpec(NamedTuple):
+    """Static (hashable) description of the stack."""
+
+    widths: tuple[int, ...]
+    obs_dim: int
+    cell: CellSpec
+    forward: bool = True  # h_{t-1}^{l+1} into cell l
+    input_skip: bool = False  # x_t into every cell above the first
+    recurrent: bool = False  # h_{t-1}^l into cell l
+
+    @property
+    def num_cells(self) -> int:
+        return len(self.widths)
+
+    @property
+    def w_max(self) -> int:
+        return max(self.widths)
+
+    def input_parts(self, l: int) -> tuple[tuple[str, int], ...]:
+        """The blocks of cell ``l``'s input, in order: (name, size)."""
+        w, L = self.widths, self.num_cells
+        parts = [("below", self.obs_dim if l == 0 else w[l - 1])]
+        if self.input_skip and l > 0:
+            parts.append(("x", self.obs_dim))
+        if self.forward and l < L - 1:
+            parts.append(("above_tm1", w[l + 1]))
+        if self.recurrent:
+            parts.append(("own_tm1", w[l]))
+        return tuple(parts)
+
+    def input_dim(self, l: int) -> int:
+        return sum(n for _, n in self.input_parts(l))
+
+    @property
+    def d_in_max(self) -> int:
+        return max(self.input_dim(l) for l in range(self.num_cells))
+
+
+class Context(NamedTuple):
+    """The carry across time: every cell's activations at t-1."""
+
+    h: jax.Array  # [L, W_max]; zeros at an episode start
+
+
+class StepOut(NamedTuple):
+    h: jax.Array  # [L, W_max] activations at t
+    q: jax.Array  # [L, A] every cell's Q-values (zeros if not computed)
+    u: jax.Array  # [L, D_in_max] every cell's input (constants for the local loss)
+
+
+def out_masks(spec: NetSpec) -> np.ndarray:
+    """``[L, W_max]`` 1.0 on real units, 0.0 on padding."""
+    m = np.zeros((spec.num_cells, spec.w_max), np.float32)
+    for l, w in enumerate(spec.widths):
+        m[l, :w] = 1.0
+    return m
+
+
+def init_network(key: jax.Array, spec: NetSpec) -> dict:
+    """Stacked, padded parameters: every leaf has a leading ``[L]`` axis."""
+    keys = jax.random.split(key, spec.num_cells)
+    cells = [
+        pad_cell(init_cell(keys[l], spec.input_dim(l), w, spec.cell), spec.d_in_max, spec.w_max)
+        for l, w in enumerate(spec.widths)
+    ]
+    return jax.tree.map(lambda *xs: jnp.stack(xs), *cells)
+
+
+def zero_context(spec: NetSpec) -> Context:
+    return Context(h=jnp.zeros((spec.num_cells, spec.w_max), jnp.float32))
+
+
+def cell_input(spec: NetSpec, l: int, x: jax.Array, below: jax.Array, h_tm1: jax.Array) -> jax.Array:
+    """Cell ``l``'s input ``[D_in_max]``: its blocks concatenated, zero-padded.
+
+    ``below`` is h_t^{l-1} (``[W_max]``, ignored for l = 0, which reads x).
+    """
+    w = spec.widths
+    blocks = {
+        "below": x if l == 0 else jax.lax.stop_gradient(below[: w[l - 1]]),
+        "x": x,
+        "above_tm1": jax.lax.stop_gradient(h_tm1[l + 1, : w[l + 1]]) if l + 1 < spec.num_cells else None,
+        "own_tm1": jax.lax.stop_gradient(h_tm1[l, : w[l]]),
+    }
+    u = jnp.concatenate([blocks[name] for name, _ in spec.input_parts(l)])
+    return jnp.pad(u, (0, spec.d_in_max - u.shape[0]))
+
+
+def network_step(params: dict, spec: NetSpec, ctx: Context, x: jax.Array) -> StepOut:
+    """One time step through the stack, unbatched.
+
+    Args:
+      params: stacked cell parameters ``[L, ...]``.
+      ctx: ``h [L, W_max]`` activations at t-1.
+      x: ``[D]`` flattened observation at t.
+    """
+    chex.assert_shape(x, (spec.obs_dim,))
+    chex.assert_shape(ctx.h, (spec.num_cells, spec.w_max))
+    masks = jnp.asarray(out_masks(spec))
+    hs, qs, us = [], [], []
+    below = x
+    for l in range(spec.num_cells):
+        p_l = jax.tree.map(lambda a, l=l: a[l], params)
+        u = cell_input(spec, l, x, below, ctx.h)
+        h, q = cell_apply(p_l, u, spec.cell, masks[l])
+        hs.append(h)
+        qs.append(q)
+        us.append(u)
+        below = h
+    return StepOut(h=jnp.stack(hs), q=jnp.stack(qs), u=jnp.stack(us))
+
+
+def burn_in(params: dict, spec: NetSpec, x_seq: jax.Array, is_first: jax.Array) -> Context:
+    """Run the stack over ``x_seq [K, D]`` from a zero context.
+
+    The context is zeroed before every step that starts an episode
+    (``is_first [K]``), which is the same as clamping the window at the
+    episode start. Returns the context after the last step (a constant).
+    """
+    chex.assert_rank(x_seq, 2)
+    chex.assert_shape(is_first, (x_seq.shape[0],))
+
+    def body(ctx, inp):
+        x, first = inp
+        ctx = Context(h=jnp.where(first, 0.0, ctx.h))
+        return Context(h=network_step(params, spec, ctx, x).h), None
+
+    ctx, _ = jax.lax.scan(body, zero_context(spec), (x_seq, is_first))
+    return Context(h=jax.lax.stop_gradient(ctx.h))

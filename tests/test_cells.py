@@ -1,0 +1,96 @@
+"""Cell kernels against hand-computed values, with and without jit; padding is inert."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from lfjax.cells import CellSpec, cell_apply, init_cell, pad_cell
+
+U = jnp.array([1.0, -1.0])
+W_IN = jnp.array([[1.0, 0.0], [0.5, 1.0]])
+B_IN = jnp.array([0.0, 0.5])
+# u @ W_in + b = [0.5, -0.5]  ->  h = relu = [0.5, 0]
+
+
+def lf_params():
+    return {
+        "w_in": W_IN,
+        "b_in": B_IN,
+        "w_q": jnp.array([[[1.0, 0.0], [0.0, 1.0]], [[0.0, 2.0], [1.0, 0.0]]]),
+        "b_q": jnp.array([[0.0, 0.0], [0.1, 0.0]]),
+    }
+
+
+def ad_params(layer_norm):
+    p = {
+        "w_in": W_IN,
+        "b_in": B_IN,
+        "w_z1": jnp.array([[[1.0, 2.0]], [[0.0, 0.0]]]),  # [D_in, H=1, W]: z1 = [1, 2]
+        "w_z2": jnp.array([[[1.0, -1.0]], [[0.0, 0.0]]]),  # [D_in, H=1, A]: z2 = [1, -1]
+    }
+    if layer_norm:
+        p["ln_scale"] = jnp.ones(2)
+        p["ln_bias"] = jnp.zeros(2)
+    return p
+
+
+@pytest.mark.parametrize("jit", [False, True])
+def test_lf_cell_hand_values(jit):
+    spec = CellSpec(num_actions=2, attention="lf")
+    f = (lambda p, u: cell_apply(p, u, spec))
+    f = jax.jit(f) if jit else f
+    h, q = f(lf_params(), U)
+    np.testing.assert_allclose(h, [0.5, 0.0], atol=1e-7)
+    # a=0: W_q h = [0.5, 0] -> tanh -> [0.46212, 0]; <., h> = 0.23106
+    # a=1: W_q h + b = [0.1, 0.5] -> tanh -> [0.09967, 0.46212]; <., h> = 0.04983
+    np.testing.assert_allclose(q, [0.2310585786, 0.0498339973], atol=1e-6)
+
+
+@pytest.mark.parametrize("jit", [False, True])
+def test_ad_cell_hand_values(jit):
+    spec = CellSpec(num_actions=2, attention="ad", num_heads=1)
+    f = (lambda p, u: cell_apply(p, u, spec))
+    f = jax.jit(f) if jit else f
+    h, q = f(ad_params(False), U)
+    np.testing.assert_allclose(h, [0.5, 0.0], atol=1e-7)
+    # W = z2^T z1 = [[1, 2], [-1, -2]]; rows standardised -> [[-1, 1], [1, -1]];
+    # tanh(1) = 0.761594; Q = W h = [-0.380797, 0.380797]
+    np.testing.assert_allclose(q, [-0.380797, 0.380797], atol=1e-5)
+
+
+@pytest.mark.parametrize("jit", [False, True])
+def test_ad_cell_layer_norm_hand_values(jit):
+    spec = CellSpec(num_actions=2, attention="ad", num_heads=1, layer_norm=True)
+    f = (lambda p, u: cell_apply(p, u, spec))
+    f = jax.jit(f) if jit else f
+    h, q = f(ad_params(True), U)
+    # LN([0.5, 0]): mean 0.25, var 0.0625 -> [1, -1] (eps 1e-6)
+    np.testing.assert_allclose(h, [1.0, -1.0], atol=1e-4)
+    # Q = tanh(+-1) . [1, -1] = [-1.523188, 1.523188]
+    np.testing.assert_allclose(q, [-1.523188, 1.523188], atol=1e-4)
+
+
+@pytest.mark.parametrize(
+    "spec",
+    [
+        CellSpec(num_actions=3, attention="lf"),
+        CellSpec(num_actions=3, attention="ad", layer_norm=True, num_heads=4),
+    ],
+)
+def test_padding_is_inert(spec):
+    d_in, w = 5, 4
+    p = init_cell(jax.random.key(1), d_in, w, spec)
+    p = jax.tree.map(lambda x: x + 0.1, p)  # nonzero biases too
+    u = jax.random.normal(jax.random.key(2), (d_in,))
+    h, q = cell_apply(p, u, spec)
+    pp = pad_cell(p, 9, 7)
+    mask = jnp.array([1.0] * w + [0.0] * 3)
+    hp, qp = cell_apply(pp, jnp.pad(u, (0, 4)), spec, mask)
+    np.testing.assert_allclose(hp[:w], h, rtol=1e-5, atol=1e-6)
+    np.testing.assert_array_equal(hp[w:], 0.0)
+    np.testing.assert_allclose(qp, q, rtol=1e-5, atol=1e-6)
+    # and padded weights get exactly zero gradient
+    g = jax.grad(lambda p: cell_apply(p, jnp.pad(u, (0, 4)), spec, mask)[1].sum())(pp)
+    np.testing.assert_array_equal(g["w_in"][d_in:], 0.0)
+    np.testing.assert_array_equal(g["w_in"][:, w:], 0.0)

@@ -1,0 +1,86 @@
+"""No error signal crosses cells; the vmapped update equals a per-cell loop."""
+
+import jax
+import numpy as np
+import pytest
+
+from lfjax.agents import lf
+from lfjax.network import init_network
+from tests.helpers import random_batch, tiny_cfg
+
+CASES = [
+    dict(agent="lf", context="stored"),
+    dict(agent="lf", context="burn_in", context_len=3, double_q=True),
+    dict(agent="ad", context="stored", loss="huber"),
+    dict(agent="ad", context="burn_in", context_len=3),
+]
+
+
+def setup(case, obs_dim=5, num_actions=3):
+    cfg = tiny_cfg(**case)
+    spec = lf.net_spec(cfg, obs_dim, num_actions)
+    params = init_network(jax.random.key(0), spec)
+    target = init_network(jax.random.key(1), spec)
+    s = 1 if cfg.context == "stored" else cfg.context_len + 1
+    ctx_shape = (spec.num_cells, spec.w_max) if cfg.context == "stored" else None
+    batch = random_batch(jax.random.key(2), 8, s, obs_dim, num_actions, ctx_shape)
+    return cfg, spec, params, target, batch
+
+
+@pytest.mark.parametrize("case", CASES, ids=lambda c: "-".join(map(str, c.values())))
+def test_no_gradient_crosses_cells(case):
+    cfg, spec, params, target, batch = setup(case)
+
+    def losses(p):
+        return lf.network_losses(p, target, spec, batch, cfg.gamma, cfg.double_q, cfg.context, cfg.loss)
+
+    jac = jax.jacrev(losses)(params)  # leaves [L (loss), L (param slice), ...]
+    L = spec.num_cells
+    for name, j in jac.items():
+        for l in range(L):
+            for k in range(L):
+                block = np.asarray(j[l, k])
+                if l != k:
+                    assert np.all(block == 0.0), f"d loss_{l} / d {name}[{k}] is not exactly zero"
+        # every cell does learn from its own loss
+        for l in range(L):
+            if name in ("w_in", "w_q", "w_z1"):
+                assert np.any(np.asarray(j[l, l]) != 0.0), f"d loss_{l} / d {name}[{l}] is all zero"
+
+    # the vmapped local gradients are exactly the diagonal blocks
+    u, a, y = lf.prepare(params, target, spec, batch, cfg.gamma, cfg.double_q, cfg.context)
+    grads, loss, _ = lf.local_grads(params, spec, u, a, y, cfg.loss)
+    np.testing.assert_allclose(loss, losses(params), rtol=1e-5, atol=1e-6)
+    for name, j in jac.items():
+        diag = np.stack([np.asarray(j[l, l]) for l in range(L)])
+        np.testing.assert_allclose(grads[name], diag, rtol=1e-4, atol=1e-6)
+
+
+@pytest.mark.parametrize("layers", [(4, 4, 4), (6, 4, 3)], ids=["equal", "different"])
+@pytest.mark.parametrize("jit", [False, True])
+def test_vmapped_equals_looped(layers, jit):
+    cfg, spec, params, target, batch = setup(dict(agent="lf", layers=layers))
+    u, a, y = lf.prepare(params, target, spec, batch, cfg.gamma, cfg.double_q, cfg.context)
+    f_v, f_l = lf.local_grads, lf.local_grads_looped
+    if jit:
+        f_v = jax.jit(f_v, static_argnums=(1, 5))
+        f_l = jax.jit(f_l, static_argnums=(1, 5))
+    gv, lv, qv = f_v(params, spec, u, a, y, cfg.loss)
+    gl, ll, ql = f_l(params, spec, u, a, y, cfg.loss)
+    np.testing.assert_allclose(lv, ll, rtol=1e-6)
+    np.testing.assert_allclose(qv, ql, rtol=1e-6)
+    for name in gv:
+        np.testing.assert_allclose(gv[name], gl[name], rtol=1e-5, atol=1e-7)
+
+
+def test_update_changes_only_real_weights():
+    cfg, spec, params, target, batch = setup(dict(agent="lf"))
+    agent = lf.make_lf_agent(cfg, 5, 3)
+    opt_state = agent.init_opt(params)
+    new, _, m = agent.update(params, target, opt_state, batch)
+    assert m.loss.shape == (3,) and np.all(np.isfinite(m.loss))
+    # every cell moved; padding (cell 2 has 3 of 6 units) stayed exactly zero
+    for l in range(3):
+        assert np.any(np.asarray(new["w_in"][l] != params["w_in"][l]))
+    np.testing.assert_array_equal(new["w_in"][2][:, 3:], 0.0)
+    np.testing.assert_array_equal(new["w_q"][1][:, 4:, :], 0.0)
