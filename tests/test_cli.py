@@ -1,0 +1,118 @@
+"""The command line as a user runs it: outputs, bad input, same seed same result."""
+
+import csv
+import json
+import subprocess
+import sys
+
+import jax
+import numpy as np
+import pytest
+
+from lfjax.config import make_config
+from lfjax.train import make_train, seed_keys
+
+TINY = [
+    "env=breakout",
+    "total_steps=3000",
+    "learning_starts=1000",
+    "num_envs=4",
+    "layers=[16,8]",
+    "batch_size=16",
+    "buffer_size=2000",
+    "eval_episodes=3",
+    "eval_max_steps=200",
+    "log_interval=500",
+    "num_seeds=2",
+]
+
+
+def run_cli(*args, cwd=None):
+    return subprocess.run(
+        [sys.executable, "-m", "lfjax.train", *args], capture_output=True, text=True, cwd=cwd, timeout=600
+    )
+
+
+@pytest.fixture(scope="module")
+def smoke_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("run") / "out"
+    res = run_cli(*TINY, f"out={out}", "progress=false")
+    assert res.returncode == 0, res.stderr
+    return out, res
+
+
+def test_smoke_run_writes_every_output(smoke_run):
+    out, res = smoke_run
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["env"] == "breakout" and cfg["layers"] == [16, 8] and cfg["num_seeds"] == 2
+    summary = json.loads((out / "summary.json").read_text())
+    for key in ("env", "agent", "total_steps", "num_seeds", "final_return", "steps_per_second", "wall_seconds", "num_params"):
+        assert key in summary, key
+    assert summary["total_steps"] == 3000 and summary["num_seeds"] == 2
+    assert len(summary["final_return"]) == 2
+    assert set(summary["eval_return_per_head"]) == {"act", "cell0", "cell1", "mean0-1"}
+    rows = list(csv.DictReader(open(out / "metrics.csv")))
+    assert len(rows) == 2 * 6  # 2 seeds x 3000 / 500 chunks
+    assert {"loss_cell0", "loss_cell1", "q_mean_cell0", "q_mean_cell1", "return_mean"} <= set(rows[0])
+    assert np.isfinite(float(rows[-1]["loss_cell1"]))
+    assert (out / "checkpoint" / "params.msgpack").stat().st_size > 0
+    assert "final_return" in res.stdout
+
+
+def test_cli_matches_pure_train_and_is_reproducible(smoke_run):
+    """The CLI's chunked driver gives what make_train(cfg)(key) gives, seed by seed."""
+    out, _ = smoke_run
+    cfg = make_config(json.loads((out / "config.json").read_text()))
+    outs = jax.jit(jax.vmap(make_train(cfg)))(seed_keys(cfg.seed, cfg.num_seeds))
+    rows = list(csv.DictReader(open(out / "metrics.csv")))
+    for seed in range(2):
+        cli_ret = [float(r["return_mean"]) for r in rows if int(r["seed"]) == seed]
+        cli_loss = [float(r["loss_cell0"]) for r in rows if int(r["seed"]) == seed]
+        np.testing.assert_allclose(cli_ret, np.asarray(outs.metrics.return_mean[seed]), rtol=1e-5, equal_nan=True)
+        np.testing.assert_allclose(cli_loss, np.asarray(outs.metrics.loss[seed, :, 0]), rtol=1e-4, equal_nan=True)
+    summary = json.loads((out / "summary.json").read_text())
+    np.testing.assert_allclose(summary["final_return"], np.asarray(outs.eval.returns[:, 0]).mean(-1), rtol=1e-6)
+    # and the pure function is deterministic
+    again = jax.jit(jax.vmap(make_train(cfg)))(seed_keys(cfg.seed, cfg.num_seeds))
+    for a, b in zip(jax.tree.leaves(outs.metrics), jax.tree.leaves(again.metrics)):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_seed_i_does_not_depend_on_num_seeds():
+    k2 = seed_keys(3, 2)
+    k1 = seed_keys(3, 1)
+    assert np.array_equal(jax.random.key_data(k2[0]), jax.random.key_data(k1[0]))
+
+
+BAD = [
+    (["colour=red"], "unknown key 'colour'"),
+    (["total_step=10"], "did you mean total_steps"),
+    (["env=pong"], "env='pong' is not accepted"),
+    (["agent=ppo"], "agent='ppo' is not accepted"),
+    (["preset=gpu"], "preset='gpu' is not accepted"),
+    (["total_steps=-5"], "total_steps=-5: must be >= 1"),
+    (["total_steps=lots"], "expected an integer"),
+    (["gamma=1.5"], "gamma=1.5: must be in [0, 1]"),
+    (["layers=[]"], "need at least one cell"),
+    (["batch_size=500", "buffer_size=100"], "larger than buffer_size"),
+    (["progress=maybe"], "expected a boolean"),
+    (["num_envs=3", "train_every=4"], "one must divide the other"),
+    (["agent=dqn_minatar", "env=cartpole"], "needs an image observation"),
+    (["breakout"], "is not key=value"),
+]
+
+
+@pytest.mark.parametrize("args,msg", BAD, ids=[" ".join(a) for a, _ in BAD])
+def test_bad_input_exits_2_with_one_line(args, msg, tmp_path):
+    res = run_cli(*args, f"out={tmp_path / 'o'}")
+    assert res.returncode == 2
+    assert "Traceback" not in res.stderr
+    lines = [ln for ln in res.stderr.strip().splitlines() if ln]
+    assert len(lines) == 1 and lines[0].startswith("error: "), res.stderr
+    assert msg in lines[0], lines[0]
+
+
+def test_refuses_to_overwrite_a_run(smoke_run):
+    out, _ = smoke_run
+    res = run_cli(*TINY, f"out={out}")
+    assert res.returncode == 2 and "already holds files" in res.stderr
