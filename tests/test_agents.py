@@ -1,0 +1,117 @@
+"""Baselines and variants: DQN gradients flow, parameter counts, AD switches, acting heads."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from lfjax import envs
+from lfjax.accounting import accounting
+from lfjax.agents import lf, make_agent
+from lfjax.config import make_config
+from lfjax.network import Context, init_network, network_step
+from lfjax.train import epsilon_greedy, make_train, policy_heads
+from tests.helpers import random_batch, tiny_cfg
+
+GAMES = {  # short name: (channels, actions)
+    "breakout": (4, 3),
+    "asterix": (4, 5),
+    "freeway": (7, 3),
+    "space_invaders": (6, 4),
+    "seaquest": (10, 6),
+}
+
+
+@pytest.mark.parametrize("game", GAMES)
+def test_dqn_minatar_param_count_by_hand(game):
+    c, a = GAMES[game]
+    conv = 3 * 3 * c * 16 + 16  # 16 filters 3x3, valid padding -> 8x8x16
+    dense = 8 * 8 * 16 * 128 + 128
+    out = 128 * a + a
+    cfg = make_config(agent="dqn_minatar", env=game)
+    spec = envs.make_env(game)
+    assert make_agent(cfg, spec).num_params == conv + dense + out
+    assert accounting(cfg, spec).num_params == conv + dense + out
+
+
+@pytest.mark.parametrize("preset", ["cpu", "paper"])
+def test_dqn_matches_lf_param_count(preset):
+    spec = envs.make_env("breakout")
+    n_lf = make_agent(make_config(agent="lf", preset=preset), spec).num_params
+    n_dqn = make_agent(make_config(agent="dqn", preset=preset), spec).num_params
+    assert abs(n_dqn - n_lf) / n_lf < 0.10
+    if preset == "paper":
+        # the ICLR LF network, [400, 200, 200] on 4 channels and 3 actions, counted by hand:
+        # cell0 (600*400+400) + 3*(400*400+400); cell1 (600*200+200) + 3*(200*200+200);
+        # cell2 (200*200+200) + 3*(200*200+200)
+        assert n_lf == 240_400 + 481_200 + 120_200 + 120_600 + 40_200 + 120_600
+
+
+def test_dqn_gradients_flow_through_every_layer():
+    cfg = tiny_cfg(agent="dqn", dqn_layers=(8, 8, 8))
+    agent = make_agent(cfg, envs.make_env("cartpole"))
+    params = agent.init(jax.random.key(0))
+    batch = random_batch(jax.random.key(1), 16, 1, 4, 2)
+    new, _, _ = agent.update(params, params, agent.init_opt(params), batch)
+    layers = params["params"]
+    assert len(layers) == 4
+    for name in layers:
+        moved = np.asarray(new["params"][name]["kernel"] != layers[name]["kernel"])
+        assert moved.any(), f"{name} got no gradient"
+
+
+SWITCHES = [
+    dict(input_skip=True),
+    dict(recurrent=True),
+    dict(layer_norm=True),
+    dict(attention="ad"),
+    dict(forward_connections=False),
+]
+
+
+@pytest.mark.parametrize("switch", SWITCHES, ids=lambda s: next(iter(s)))
+def test_every_switch_changes_the_computation(switch):
+    base = dict(agent="lf", layers=(6, 5, 4), forward_connections=True)
+    x = jax.random.normal(jax.random.key(3), (5,))
+    outs = []
+    for cfg in (tiny_cfg(**base), tiny_cfg(**dict(base, **switch))):
+        spec = lf.net_spec(cfg, 5, 3)
+        params = init_network(jax.random.key(0), spec)
+        ctx = Context(h=jnp.abs(jax.random.normal(jax.random.key(4), (3, spec.w_max))) * jnp.asarray(
+            np.arange(spec.w_max)[None] < np.array(spec.widths)[:, None]))
+        outs.append(np.asarray(network_step(params, spec, ctx, x).q))
+    assert not np.allclose(outs[0], outs[1])
+
+
+def test_forward_connections_off_ignores_the_context():
+    cfg = tiny_cfg(agent="lf", layers=(6, 5, 4), forward_connections=False)
+    spec = lf.net_spec(cfg, 5, 3)
+    params = init_network(jax.random.key(0), spec)
+    x = jax.random.normal(jax.random.key(3), (5,))
+    q0 = network_step(params, spec, Context(h=jnp.zeros((3, 6))), x).q
+    q1 = network_step(params, spec, Context(h=jnp.ones((3, 6))), x).q
+    np.testing.assert_array_equal(q0, q1)
+
+
+def test_acting_on_mean_versus_top_cell():
+    q = jnp.array([[0.0, 3.0], [1.0, 0.0]])  # cell0 prefers a1, cell1 (top) prefers a0
+    for act_on, expected in (("top", 0), ("mean", 1)):
+        _, heads = policy_heads(2, act_on, per_cell=True)
+        a = epsilon_greedy(jax.random.key(0), jnp.asarray(heads[0]) @ q, 0.0)
+        assert int(a) == expected
+    names, heads = policy_heads(3, "mean", per_cell=True)
+    assert names == ("act", "cell0", "cell1", "cell2", "mean0-1", "mean0-2")
+    np.testing.assert_allclose(heads[4], [0.5, 0.5, 0.0])
+
+
+@pytest.mark.parametrize(
+    "agent,env",
+    [("lf", "breakout"), ("ad", "breakout"), ("dqn", "breakout"), ("dqn_minatar", "breakout"),
+     ("lf", "cartpole"), ("ad", "acrobot"), ("dqn", "cartpole")],
+)
+def test_smoke_every_agent(agent, env):
+    cfg = tiny_cfg(agent=agent, env=env, layers=(8, 8), total_steps=1200, learning_starts=400, log_interval=400,
+                   context="burn_in" if agent == "ad" else "stored", context_len=2, num_envs=4 if agent != "dqn_minatar" else 1)
+    out = jax.jit(make_train(cfg))(jax.random.key(0))
+    assert np.all(np.isfinite(np.asarray(out.metrics.loss[-1])))
+    assert out.eval.returns.shape[-1] == cfg.eval_episodes
