@@ -54,7 +54,7 @@ def lf_accounting(cfg, obs_dim: int, num_actions: int) -> Accounting:
 
 
 def _mlp_macs(dims: list[int]) -> list[int]:
-    return [a * b for a, b in zip(dims[:-1], dims[1:])]
+    return [a * b for a, b in zip(dims[:-1], dims[1:], strict=True)]
 
 
 def dqn_accounting(cfg, obs_dim: int, obs_shape: tuple[int, ...], num_actions: int) -> Accounting:

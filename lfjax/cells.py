@@ -107,9 +107,7 @@ def standardise_rows(w: jax.Array, mask: jax.Array) -> jax.Array:
     return (w - mean) / (jnp.sqrt(var) + STD_EPS)
 
 
-def cell_apply(
-    p: dict, u: jax.Array, spec: CellSpec, out_mask: jax.Array | None = None
-) -> tuple[jax.Array, jax.Array]:
+def cell_apply(p: dict, u: jax.Array, spec: CellSpec, out_mask: jax.Array | None = None) -> tuple[jax.Array, jax.Array]:
     """One cell at one time step.
 
     Args:

@@ -272,9 +272,7 @@ def _unknown_key(key: str) -> ConfigError:
 
     close = difflib.get_close_matches(key, _FIELDS, n=1)
     hint = f" (did you mean {close[0]}?)" if close else ""
-    return ConfigError(
-        f"unknown key {key!r}{hint}; accepted keys: {', '.join(sorted(_FIELDS))}"
-    )
+    return ConfigError(f"unknown key {key!r}{hint}; accepted keys: {', '.join(sorted(_FIELDS))}")
 
 
 def parse_overrides(args: list[str]) -> dict:
@@ -282,9 +280,7 @@ def parse_overrides(args: list[str]) -> dict:
     out: dict = {}
     for arg in args:
         if "=" not in arg:
-            raise ConfigError(
-                f"argument {arg!r} is not key=value (e.g. env=breakout total_steps=20000)"
-            )
+            raise ConfigError(f"argument {arg!r} is not key=value (e.g. env=breakout total_steps=20000)")
         key, raw = arg.split("=", 1)
         key = key.strip()
         if key not in _FIELDS:
@@ -317,9 +313,7 @@ def make_config(overrides: dict | None = None, **kwargs) -> Config:
 
 def _check_choice(key: str, value) -> None:
     if value not in CHOICES[key]:
-        raise ConfigError(
-            f"{key}={value!r} is not accepted; choose one of: {', '.join(CHOICES[key])}"
-        )
+        raise ConfigError(f"{key}={value!r} is not accepted; choose one of: {', '.join(CHOICES[key])}")
 
 
 def _check(cond: bool, msg: str) -> None:
@@ -370,8 +364,7 @@ def validate(cfg: Config) -> None:
     )
     _check(
         cfg.buffer_size >= cfg.num_envs * 2,
-        f"buffer_size={cfg.buffer_size}: must hold at least 2 steps of all "
-        f"num_envs={cfg.num_envs} envs",
+        f"buffer_size={cfg.buffer_size}: must hold at least 2 steps of all num_envs={cfg.num_envs} envs",
     )
     k, u = divmod(cfg.train_every, cfg.num_envs), divmod(cfg.num_envs, cfg.train_every)
     _check(

@@ -89,18 +89,16 @@ def make_env(name: str, sticky_prob: float = 0.1, max_episode_steps: int = 0) ->
 
 def reset(spec: EnvSpec, key: jax.Array, num_envs: int):
     """Vectorised reset: ``obs [E, D] float32``, batched env state."""
-    obs, state = jax.vmap(spec.env.reset, in_axes=(0, None))(
-        jax.random.split(key, num_envs), spec.params
-    )
+    obs, state = jax.vmap(spec.env.reset, in_axes=(0, None))(jax.random.split(key, num_envs), spec.params)
     return obs.astype(jnp.float32), state
 
 
 def step(spec: EnvSpec, key: jax.Array, state, action: jax.Array):
     """Vectorised step of ``E`` envs; returns gymnax 1.0's six-tuple."""
     num_envs = action.shape[0]
-    obs, state, reward, terminated, truncated, info = jax.vmap(
-        spec.env.step, in_axes=(0, 0, 0, None)
-    )(jax.random.split(key, num_envs), state, action, spec.params)
+    obs, state, reward, terminated, truncated, info = jax.vmap(spec.env.step, in_axes=(0, 0, 0, None))(
+        jax.random.split(key, num_envs), state, action, spec.params
+    )
     return (
         obs.astype(jnp.float32),
         state,

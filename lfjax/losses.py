@@ -24,9 +24,7 @@ def q_learning_target(r_t: jax.Array, discount_t: jax.Array, q_t: jax.Array) -> 
     return r_t + discount_t * jnp.max(q_t)
 
 
-def double_q_target(
-    r_t: jax.Array, discount_t: jax.Array, q_t_value: jax.Array, q_t_selector: jax.Array
-) -> jax.Array:
+def double_q_target(r_t: jax.Array, discount_t: jax.Array, q_t_value: jax.Array, q_t_selector: jax.Array) -> jax.Array:
     """``r_t + discount_t * q_t_value[argmax q_t_selector]`` (van Hasselt et al.)."""
     chex.assert_rank([r_t, discount_t, q_t_value, q_t_selector], [0, 0, 1, 1])
     chex.assert_equal_shape([q_t_value, q_t_selector])

@@ -59,8 +59,7 @@ def prepare_out_dir(cfg: Config) -> Path:
         raise ConfigError(f"out={str(out)!r} exists and is not a directory")
     if out.is_dir() and any(out.iterdir()) and not cfg.overwrite:
         raise ConfigError(
-            f"out={str(out)!r} already holds files; pass overwrite=true to replace "
-            "them, or choose another out"
+            f"out={str(out)!r} already holds files; pass overwrite=true to replace them, or choose another out"
         )
     out.mkdir(parents=True, exist_ok=True)
     return out
@@ -175,7 +174,9 @@ def run(cfg: Config, out: Path) -> dict:
             r = np.asarray(m.return_mean)
             last_return = np.where(np.isfinite(r), r, last_return)
             bar.update(shape.chunk_steps)
-            bar.set_postfix_str(f"return {_fmt(float(np.nanmean(last_return)) if np.isfinite(last_return).any() else np.nan)}")
+            bar.set_postfix_str(
+                f"return {_fmt(float(np.nanmean(last_return)) if np.isfinite(last_return).any() else np.nan)}"
+            )
     except KeyboardInterrupt:
         bar.close()
         writer.close()
@@ -191,9 +192,7 @@ def run(cfg: Config, out: Path) -> dict:
     ev = jax.jit(jax.vmap(trainer.evaluate))(state.params, k_eval)
     returns = np.asarray(ev.returns)  # [N, P, episodes]
     eval_seconds = time.time() - t_eval
-    per_head = {
-        name: [float(x) for x in returns[:, p].mean(-1)] for p, name in enumerate(trainer.head_names)
-    }
+    per_head = {name: [float(x) for x in returns[:, p].mean(-1)] for p, name in enumerate(trainer.head_names)}
     summary = dict(
         env=cfg.env,
         agent=cfg.agent,

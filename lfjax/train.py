@@ -278,7 +278,15 @@ def make_trainer(cfg: Config, env: envs.EnvSpec | None = None) -> Trainer:
             k_reset, k_loop = jax.random.split(key)
             obs, env_state = envs.reset(env, k_reset, n_eval)
             zeros = jnp.zeros((n_eval,), jnp.float32)
-            init = (env_state, obs, _broadcast(agent.init_context(), n_eval), zeros, jnp.zeros((n_eval,), jnp.int32), jnp.zeros((n_eval,), bool), k_loop)
+            init = (
+                env_state,
+                obs,
+                _broadcast(agent.init_context(), n_eval),
+                zeros,
+                jnp.zeros((n_eval,), jnp.int32),
+                jnp.zeros((n_eval,), bool),
+                k_loop,
+            )
 
             def cond(c):
                 return jnp.logical_not(jnp.all(c[5])) & (jnp.max(c[4]) < cfg.eval_max_steps)

@@ -77,8 +77,10 @@ def test_every_switch_changes_the_computation(switch):
     for cfg in (tiny_cfg(**base), tiny_cfg(**dict(base, **switch))):
         spec = lf.net_spec(cfg, 5, 3)
         params = init_network(jax.random.key(0), spec)
-        ctx = Context(h=jnp.abs(jax.random.normal(jax.random.key(4), (3, spec.w_max))) * jnp.asarray(
-            np.arange(spec.w_max)[None] < np.array(spec.widths)[:, None]))
+        ctx = Context(
+            h=jnp.abs(jax.random.normal(jax.random.key(4), (3, spec.w_max)))
+            * jnp.asarray(np.arange(spec.w_max)[None] < np.array(spec.widths)[:, None])
+        )
         outs.append(np.asarray(network_step(params, spec, ctx, x).q))
     assert not np.allclose(outs[0], outs[1])
 
@@ -106,12 +108,28 @@ def test_acting_on_mean_versus_top_cell():
 
 @pytest.mark.parametrize(
     "agent,env",
-    [("lf", "breakout"), ("ad", "breakout"), ("dqn", "breakout"), ("dqn_minatar", "breakout"),
-     ("lf", "cartpole"), ("ad", "acrobot"), ("dqn", "cartpole")],
+    [
+        ("lf", "breakout"),
+        ("ad", "breakout"),
+        ("dqn", "breakout"),
+        ("dqn_minatar", "breakout"),
+        ("lf", "cartpole"),
+        ("ad", "acrobot"),
+        ("dqn", "cartpole"),
+    ],
 )
 def test_smoke_every_agent(agent, env):
-    cfg = tiny_cfg(agent=agent, env=env, layers=(8, 8), total_steps=1200, learning_starts=400, log_interval=400,
-                   context="burn_in" if agent == "ad" else "stored", context_len=2, num_envs=4 if agent != "dqn_minatar" else 1)
+    cfg = tiny_cfg(
+        agent=agent,
+        env=env,
+        layers=(8, 8),
+        total_steps=1200,
+        learning_starts=400,
+        log_interval=400,
+        context="burn_in" if agent == "ad" else "stored",
+        context_len=2,
+        num_envs=4 if agent != "dqn_minatar" else 1,
+    )
     out = jax.jit(make_train(cfg))(jax.random.key(0))
     assert np.all(np.isfinite(np.asarray(out.metrics.loss[-1])))
     assert out.eval.returns.shape[-1] == cfg.eval_episodes

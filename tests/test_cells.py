@@ -38,7 +38,10 @@ def ad_params(layer_norm):
 @pytest.mark.parametrize("jit", [False, True])
 def test_lf_cell_hand_values(jit):
     spec = CellSpec(num_actions=2, attention="lf")
-    f = (lambda p, u: cell_apply(p, u, spec))
+
+    def f(p, u):
+        return cell_apply(p, u, spec)
+
     f = jax.jit(f) if jit else f
     h, q = f(lf_params(), U)
     np.testing.assert_allclose(h, [0.5, 0.0], atol=1e-7)
@@ -50,7 +53,10 @@ def test_lf_cell_hand_values(jit):
 @pytest.mark.parametrize("jit", [False, True])
 def test_ad_cell_hand_values(jit):
     spec = CellSpec(num_actions=2, attention="ad", num_heads=1)
-    f = (lambda p, u: cell_apply(p, u, spec))
+
+    def f(p, u):
+        return cell_apply(p, u, spec)
+
     f = jax.jit(f) if jit else f
     h, q = f(ad_params(False), U)
     np.testing.assert_allclose(h, [0.5, 0.0], atol=1e-7)
@@ -62,7 +68,10 @@ def test_ad_cell_hand_values(jit):
 @pytest.mark.parametrize("jit", [False, True])
 def test_ad_cell_layer_norm_hand_values(jit):
     spec = CellSpec(num_actions=2, attention="ad", num_heads=1, layer_norm=True)
-    f = (lambda p, u: cell_apply(p, u, spec))
+
+    def f(p, u):
+        return cell_apply(p, u, spec)
+
     f = jax.jit(f) if jit else f
     h, q = f(ad_params(True), U)
     # LN([0.5, 0]): mean 0.25, var 0.0625 -> [1, -1] (eps 1e-6)

@@ -46,7 +46,16 @@ def test_smoke_run_writes_every_output(smoke_run):
     cfg = json.loads((out / "config.json").read_text())
     assert cfg["env"] == "breakout" and cfg["layers"] == [16, 8] and cfg["num_seeds"] == 2
     summary = json.loads((out / "summary.json").read_text())
-    for key in ("env", "agent", "total_steps", "num_seeds", "final_return", "steps_per_second", "wall_seconds", "num_params"):
+    for key in (
+        "env",
+        "agent",
+        "total_steps",
+        "num_seeds",
+        "final_return",
+        "steps_per_second",
+        "wall_seconds",
+        "num_params",
+    ):
         assert key in summary, key
     assert summary["total_steps"] == 3000 and summary["num_seeds"] == 2
     assert len(summary["final_return"]) == 2
@@ -74,7 +83,7 @@ def test_cli_matches_pure_train_and_is_reproducible(smoke_run):
     np.testing.assert_allclose(summary["final_return"], np.asarray(outs.eval.returns[:, 0]).mean(-1), rtol=1e-6)
     # and the pure function is deterministic
     again = jax.jit(jax.vmap(make_train(cfg)))(seed_keys(cfg.seed, cfg.num_seeds))
-    for a, b in zip(jax.tree.leaves(outs.metrics), jax.tree.leaves(again.metrics)):
+    for a, b in zip(jax.tree.leaves(outs.metrics), jax.tree.leaves(again.metrics), strict=True):
         np.testing.assert_array_equal(a, b)
 
 
@@ -116,3 +125,37 @@ def test_refuses_to_overwrite_a_run(smoke_run):
     out, _ = smoke_run
     res = run_cli(*TINY, f"out={out}")
     assert res.returncode == 2 and "already holds files" in res.stderr
+
+
+def test_saved_policy_loads_and_plays(smoke_run):
+    from lfjax import envs, policy
+
+    out, _ = smoke_run
+    pi = policy.load(out, seed=1)
+    spec = envs.make_env("breakout")
+    obs, state = spec.env.reset(jax.random.key(0), spec.params)
+    pi.reset()
+    for i in range(5):
+        a = pi.act(obs, epsilon=0.05, key=jax.random.key(i))
+        assert 0 <= a < 3
+        obs, state, *_ = spec.env.step(jax.random.key(100 + i), state, a, spec.params)
+    assert pi.q_values(obs).shape == (2, 3)  # two cells, three actions
+    # the greedy action is the acting head's argmax
+    cell1 = policy.load(out, seed=1, head="cell1")
+    cell1.reset()
+    pi.reset()
+    q = pi.q_values(obs)
+    assert int(np.argmax(q[1])) == cell1.act(obs)
+
+
+def test_evaluate_cli(smoke_run):
+    out, _ = smoke_run
+    res = subprocess.run(
+        [sys.executable, "-m", "lfjax.evaluate", f"out={out}", "episodes=2"], capture_output=True, text=True
+    )
+    assert res.returncode == 0, res.stderr
+    result = json.loads(res.stdout.strip().splitlines()[-1])
+    assert set(result["return_per_head"]) == {"act", "cell0", "cell1", "mean0-1"}
+    assert len(result["return_per_head"]["act"]) == 2
+    res = subprocess.run([sys.executable, "-m", "lfjax.evaluate", "out=/nonexistent"], capture_output=True, text=True)
+    assert res.returncode == 2 and res.stderr.startswith("error: ") and "Traceback" not in res.stderr

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import flax.linen as nn
 import jax
@@ -41,7 +41,7 @@ class MinAtarQNet(nn.Module):
 
 def mlp_num_params(obs_dim: int, widths: Sequence[int], num_actions: int) -> int:
     dims = [obs_dim, *widths, num_actions]
-    return sum(a * b + b for a, b in zip(dims[:-1], dims[1:]))
+    return sum(a * b + b for a, b in zip(dims[:-1], dims[1:], strict=True))
 
 
 def matched_widths(target: int, obs_dim: int, num_actions: int, shape: Sequence[int]) -> tuple[int, ...]:
@@ -63,7 +63,9 @@ def make_dqn_agent(cfg, obs_dim: int, obs_shape: tuple[int, ...], num_actions: i
         if len(obs_shape) != 3:
             from lfjax.config import ConfigError
 
-            raise ConfigError(f"agent=dqn_minatar needs an image observation (MinAtar); env={cfg.env} has shape {obs_shape}")
+            raise ConfigError(
+                f"agent=dqn_minatar needs an image observation (MinAtar); env={cfg.env} has shape {obs_shape}"
+            )
         net = MinAtarQNet(obs_shape=tuple(obs_shape), num_actions=num_actions)
     else:
         widths = cfg.dqn_layers or matched_widths(lf_params, obs_dim, num_actions, cfg.layers)

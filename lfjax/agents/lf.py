@@ -113,7 +113,9 @@ def local_grads_looped(params, spec: NetSpec, u, a_tm1, y, loss_kind: str):
     """The same as :func:`local_grads`, one cell at a time (tests, benchmarks)."""
     fn = jax.value_and_grad(partial(cell_loss, cell=spec.cell, loss_kind=loss_kind), has_aux=True)
     masks = jnp.asarray(out_masks(spec))
-    outs = [fn(jax.tree.map(lambda x, l=l: x[l], params), u[:, l], a_tm1, y[:, l], masks[l]) for l in range(spec.num_cells)]
+    outs = [
+        fn(jax.tree.map(lambda x, l=l: x[l], params), u[:, l], a_tm1, y[:, l], masks[l]) for l in range(spec.num_cells)
+    ]
     grads = jax.tree.map(lambda *g: jnp.stack(g), *[g for _, g in outs])
     loss = jnp.stack([lq[0] for lq, _ in outs])
     q_mean = jnp.stack([lq[1] for lq, _ in outs])
@@ -130,7 +132,9 @@ def prepare(params, target_params, spec: NetSpec, batch: Transition, gamma: floa
     return jax.lax.stop_gradient(out_t.u), batch.action[:, -1], y
 
 
-def network_losses(params, target_params, spec: NetSpec, batch: Transition, gamma: float, double_q: bool, mode: str, loss_kind: str):
+def network_losses(
+    params, target_params, spec: NetSpec, batch: Transition, gamma: float, double_q: bool, mode: str, loss_kind: str
+):
     """Every cell's loss ``[L]`` computed straight through the network.
 
     The reference semantics for tests: its Jacobian w.r.t. ``params`` must be

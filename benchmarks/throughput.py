@@ -1,0 +1,373 @@
+"""Throughput on the current machine, side by side in one run.
+
+    python -m benchmarks.throughput            # full (about 10 minutes on 2 cores)
+    python -m benchmarks.throughput --quick    # tiny sizes (the test suite's check)
+
+Writes ``benchmarks/results/<date>-<host>.json`` and ``benchmarks/RESULTS.md``
+(``--out DIR`` to write elsewhere). Every figure: compiled, after warm-up,
+``jax.block_until_ready``, min and median over repeats; compile time apart.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import platform
+import socket
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from lfjax import envs
+from lfjax.accounting import accounting
+from lfjax.agents import lf as lf_mod
+from lfjax.agents import make_agent
+from lfjax.config import make_config
+from lfjax.replay import Transition
+from lfjax.train import make_trainer, seed_keys, split_run_key
+
+
+def timeit(fn, *args, repeats=5, inner=1):
+    """(compile seconds, min seconds per call, median seconds per call)."""
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn(*args))
+    compile_s = time.perf_counter() - t0
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for _ in range(inner):
+            out = fn(*args)
+        jax.block_until_ready(out)
+        times.append((time.perf_counter() - t0) / inner)
+    return compile_s, float(np.min(times)), float(np.median(times))
+
+
+def matmul_peak(n=1024, repeats=10):
+    a = jax.random.normal(jax.random.key(0), (n, n), jnp.float32)
+    f = jax.jit(lambda x: x @ x)
+    _, best, med = timeit(f, a, repeats=repeats, inner=5)
+    return dict(n=n, gflops_best=2 * n**3 / best / 1e9, gflops_median=2 * n**3 / med / 1e9)
+
+
+def fake_batch(agent, spec, batch, seq_len):
+    k = jax.random.split(jax.random.key(1), 6)
+    b, s = batch, seq_len
+    obs = (jax.random.uniform(k[0], (b, s, spec.obs_dim)) < 0.1).astype(spec.obs_dtype)
+    return Transition(
+        obs=obs,
+        action=jax.random.randint(k[1], (b, s), 0, spec.num_actions),
+        reward=jax.random.normal(k[2], (b, s)),
+        terminated=jax.random.bernoulli(k[3], 0.05, (b, s)),
+        next_obs=obs,
+        is_first=jax.random.bernoulli(k[4], 0.05, (b, s)),
+        context=None if agent.context_shape is None else jnp.abs(jax.random.normal(k[5], (b, s, *agent.context_shape))),
+    )
+
+
+def bench_update(cfg, spec, repeats):
+    agent = make_agent(cfg, spec)
+    params = agent.init(jax.random.key(0))
+    opt = agent.init_opt(params)
+    batch = fake_batch(agent, spec, cfg.batch_size, agent.seq_len)
+    n = 20
+
+    @jax.jit
+    def many(params, opt):
+        def body(c, _):
+            p, o = c
+            p, o, _ = agent.update(p, params, o, batch)
+            return (p, o), None
+
+        return jax.lax.scan(body, (params, opt), None, n)[0]
+
+    comp, best, med = timeit(many, params, opt, repeats=repeats)
+    acc = accounting(cfg, spec)
+    return dict(
+        agent=cfg.agent,
+        batch=cfg.batch_size,
+        context=cfg.context,
+        layers=list(cfg.layers),
+        num_params=agent.num_params,
+        updates_per_s=n / med,
+        updates_per_s_best=n / best,
+        compile_s=comp,
+        update_macs=acc.update_macs,
+        model_gflops=2 * acc.update_macs * n / med / 1e9,
+    )
+
+
+def bench_vmap_vs_loop(layers, spec, repeats, batch=256):
+    cfg = make_config(agent="lf", layers=layers, batch_size=batch)
+    nspec = lf_mod.net_spec(cfg, spec.obs_dim, spec.num_actions)
+    agent = make_agent(cfg, spec)
+    params = agent.init(jax.random.key(0))
+    b = fake_batch(agent, spec, batch, 1)
+    u, a, y = jax.jit(lambda p: lf_mod.prepare(p, p, nspec, b, 0.99, False, "stored"))(params)
+    res = {}
+    for name, fn in (("vmapped", lf_mod.local_grads), ("looped", lf_mod.local_grads_looped)):
+        f = jax.jit(lambda p, fn=fn: fn(p, nspec, u, a, y, "mse"))
+        comp, best, med = timeit(f, params, repeats=repeats, inner=10)
+        res[name] = dict(grads_per_s=1 / med, compile_s=comp)
+    res["speedup_vmapped_over_looped"] = res["vmapped"]["grads_per_s"] / res["looped"]["grads_per_s"]
+    res["layers"] = list(layers)
+    return res
+
+
+def bench_train(cfg, repeats=1, chunks=2):
+    """Env steps per second of the harness's train chunks (after warm-up and compile)."""
+    t = make_trainer(cfg)
+    keys = seed_keys(cfg.seed, cfg.num_seeds)
+    k_init, _ = jax.vmap(split_run_key)(keys)
+    state = jax.jit(jax.vmap(t.init))(k_init)
+    warm = jax.jit(jax.vmap(t.warmup_chunk, in_axes=(0, None)))
+    train = jax.jit(jax.vmap(t.train_chunk, in_axes=(0, None)))
+    for c in range(t.shape.warmup_chunks):
+        state, _ = warm(state, c)
+    t0 = time.perf_counter()
+    state, m = train(state, t.shape.warmup_chunks)
+    jax.block_until_ready(m)
+    compile_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    for c in range(chunks):
+        state, m = train(state, t.shape.warmup_chunks + 1 + c)
+    jax.block_until_ready(m)
+    secs = time.perf_counter() - t0
+    steps = chunks * t.shape.chunk_steps * cfg.num_seeds
+    return dict(
+        env=cfg.env,
+        agent=cfg.agent,
+        num_seeds=cfg.num_seeds,
+        num_envs=cfg.num_envs,
+        batch=cfg.batch_size,
+        train_every=cfg.train_every,
+        context=cfg.context,
+        layers=list(cfg.layers),
+        env_steps_per_s=steps / secs,
+        first_chunk_s_incl_compile=compile_s,
+    )
+
+
+def bench_env_alone(name, num_envs=16, steps=2000):
+    spec = envs.make_env(name)
+
+    @jax.jit
+    def run(key):
+        obs, state = envs.reset(spec, key, num_envs)
+
+        def body(c, k):
+            state = c
+            ka, ks = jax.random.split(k)
+            a = jax.random.randint(ka, (num_envs,), 0, spec.num_actions)
+            _, state, r, *_ = envs.step(spec, ks, state, a)
+            return state, r.sum()
+
+        return jax.lax.scan(body, state, jax.random.split(key, steps))[1].sum()
+
+    _, best, med = timeit(run, jax.random.key(0), repeats=3)
+    return dict(env=name, num_envs=num_envs, env_steps_per_s=steps * num_envs / med)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--quick", action="store_true", help="tiny sizes: checks the benchmark runs")
+    ap.add_argument("--out", default=str(Path(__file__).parent))
+    args = ap.parse_args(argv)
+    q = args.quick
+    rep = 2 if q else 5
+    spec = envs.make_env("breakout")
+    lf_layers = (32, 16) if q else (256, 128, 128)
+    res = dict(
+        meta=dict(
+            date=datetime.datetime.now().isoformat(timespec="seconds"),
+            host=socket.gethostname(),
+            jax=jax.__version__,
+            jaxlib=jax.lib.__version__ if hasattr(jax.lib, "__version__") else jax.__version__,
+            device=str(jax.devices()[0]),
+            cpu_count=os.cpu_count(),
+            platform=platform.platform(),
+            quick=q,
+        )
+    )
+    res["matmul_peak"] = matmul_peak(256 if q else 1024)
+    print("matmul peak", res["matmul_peak"], flush=True)
+
+    # 1. update step, LF vs matched DQN
+    rows = []
+    for batch in (32,) if q else (32, 256):
+        for agent, context in (("lf", "stored"), ("lf", "burn_in"), ("dqn", "stored")):
+            cfg = make_config(agent=agent, layers=lf_layers, batch_size=batch, context=context)
+            rows.append(bench_update(cfg, spec, rep))
+            print(rows[-1], flush=True)
+    for r in rows:
+        r["mfu"] = r["model_gflops"] / res["matmul_peak"]["gflops_median"]
+    res["update"] = rows
+    by = {(r["agent"], r["context"], r["batch"]): r["updates_per_s"] for r in rows}
+    res["update_ratio_lf_over_dqn"] = {
+        f"{ctx}_batch{b}": by[("lf", ctx, b)] / by[("dqn", "stored", b)] for (a, ctx, b) in by if a == "lf"
+    }
+
+    # 2. vmapped vs looped per-layer gradients
+    res["vmap_vs_loop"] = [
+        bench_vmap_vs_loop(ls, spec, rep, batch=32 if q else 256)
+        for ls in (((16, 16), (32, 16)) if q else ((200, 200, 200), (400, 200, 200)))
+    ]
+    print(res["vmap_vs_loop"], flush=True)
+
+    # 4. whole training throughput, and the env alone
+    tiny = dict(total_steps=4000, learning_starts=1000, log_interval=1000, layers=(16, 16)) if q else {}
+    res["train"] = []
+    for env in ("breakout",) if q else ("breakout", "seaquest"):
+        for agent in ("lf", "dqn"):
+            cfg = make_config(agent=agent, env=env, progress=False, **tiny)
+            if not q:
+                cfg = make_config(dict(cfg.to_dict(), log_interval=16_000))
+            res["train"].append(bench_train(cfg))
+            print(res["train"][-1], flush=True)
+    res["env_alone"] = [
+        bench_env_alone(e, steps=200 if q else 2000) for e in (("breakout",) if q else ("breakout", "seaquest"))
+    ]
+
+    # 5. seed scaling: N seeds vmapped vs N one after another
+    res["seed_scaling"] = []
+    for n in (1, 2) if q else (1, 4, 16):
+        base = dict(
+            agent="lf",
+            env="breakout",
+            progress=False,
+            layers=(32, 16),
+            total_steps=8000,
+            learning_starts=2000,
+            log_interval=2000,
+            num_envs=4,
+            batch_size=32,
+            train_every=4,
+        )
+        vm = bench_train(make_config(dict(base, num_seeds=n)))
+        one = bench_train(make_config(dict(base, num_seeds=1)))
+        res["seed_scaling"].append(
+            dict(
+                seeds=n,
+                vmapped_steps_per_s=vm["env_steps_per_s"],
+                sequential_steps_per_s=one["env_steps_per_s"],
+                speedup=vm["env_steps_per_s"] / one["env_steps_per_s"],
+            )
+        )
+        print(res["seed_scaling"][-1], flush=True)
+
+    # 6. against the anchors (DESIGN 4)
+    if not q:
+        anchors = []
+        ad_ref = dict(
+            agent="ad",
+            env="breakout",
+            num_envs=1,
+            layers=(128, 96, 96),
+            batch_size=512,
+            context="burn_in",
+            context_len=10,
+            train_every=2,
+            learning_starts=2000,
+            total_steps=40_000,
+            log_interval=1000,
+            progress=False,
+        )
+        for label, over, anchor in (
+            ("ad reference settings (batch 512, burn-in 10)", {}, 11.5),
+            ("ad reference settings, stored activations", dict(context="stored"), 11.5),
+            ("ad reference settings at batch 32", dict(batch_size=32), 54.0),
+            ("dqn_minatar paper settings", dict(agent="dqn_minatar", layers=(400, 200, 200)), 316.0),
+        ):
+            cfg = make_config(dict(ad_ref, **over))
+            r = bench_train(cfg, chunks=1)
+            r.update(label=label, anchor_env_steps_per_s=anchor, ratio=r["env_steps_per_s"] / anchor)
+            anchors.append(r)
+            print(r, flush=True)
+        res["anchors"] = anchors
+
+    out = Path(args.out)
+    (out / "results").mkdir(parents=True, exist_ok=True)
+    stamp = datetime.date.today().isoformat()
+    path = out / "results" / f"{stamp}-{socket.gethostname()}{'-quick' if q else ''}.json"
+    path.write_text(json.dumps(res, indent=2))
+    (out / ("RESULTS-quick.md" if q else "RESULTS.md")).write_text(render_md(res, path.name))
+    print(f"wrote {path}")
+    return res
+
+
+def render_md(res, json_name):
+    m = res["meta"]
+    lines = [
+        "# Throughput results",
+        "",
+        f"`python -m benchmarks.throughput` on {m['host']} ({m['cpu_count']} CPUs, {m['device']}), "
+        f"jax {m['jax']}, {m['date']}. Raw figures: `results/{json_name}`.",
+        "",
+        f"float32 matmul peak ({res['matmul_peak']['n']}^2, jitted): "
+        f"{res['matmul_peak']['gflops_median']:.1f} GFLOP/s (median).",
+        "",
+        "## Update step (compiled, 20 updates per call, median of repeats)",
+        "",
+        "| agent | context | batch | params | updates/s | model GFLOP/s | MFU |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for r in res["update"]:
+        lines.append(
+            f"| {r['agent']} | {r['context']} | {r['batch']} | {r['num_params']:,} | {r['updates_per_s']:.1f} | "
+            f"{r['model_gflops']:.1f} | {100 * r['mfu']:.0f}% |"
+        )
+    lines += [
+        "",
+        "LF / matched DQN update speed: "
+        + ", ".join(f"{k} {v:.2f}x" for k, v in res["update_ratio_lf_over_dqn"].items()),
+        "",
+    ]
+    lines += [
+        "## Vmapped vs looped per-layer gradients",
+        "",
+        "| layers | vmapped grads/s | looped grads/s | speedup |",
+        "|---|---|---|---|",
+    ]
+    for r in res["vmap_vs_loop"]:
+        lines.append(
+            f"| {r['layers']} | {r['vmapped']['grads_per_s']:.1f} | {r['looped']['grads_per_s']:.1f} | "
+            f"{r['speedup_vmapped_over_looped']:.2f}x |"
+        )
+    lines += ["", "## Whole training (cpu preset, train phase)", "", "| env | agent | env steps/s |", "|---|---|---|"]
+    for r in res["train"]:
+        lines.append(f"| {r['env']} | {r['agent']} | {r['env_steps_per_s']:.0f} |")
+    for r in res["env_alone"]:
+        lines.append(f"| {r['env']} | env alone, random actions, {r['num_envs']} envs | {r['env_steps_per_s']:.0f} |")
+    lines += [
+        "",
+        "## Seed scaling (tiny LF run)",
+        "",
+        "| seeds | vmapped steps/s | 1 seed steps/s | speedup |",
+        "|---|---|---|---|",
+    ]
+    for r in res["seed_scaling"]:
+        lines.append(
+            f"| {r['seeds']} | {r['vmapped_steps_per_s']:.0f} | {r['sequential_steps_per_s']:.0f} | "
+            f"{r['speedup']:.2f}x |"
+        )
+    if "anchors" in res:
+        lines += [
+            "",
+            "## Against the anchors (DESIGN 4)",
+            "",
+            "| setting | env steps/s | anchor | ratio |",
+            "|---|---|---|---|",
+        ]
+        for r in res["anchors"]:
+            lines.append(
+                f"| {r['label']} | {r['env_steps_per_s']:.1f} | {r['anchor_env_steps_per_s']} | {r['ratio']:.2f}x |"
+            )
+    return "\n".join(lines) + "\n"
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,108 @@
+"""Saved policies: ``load(out_dir)`` gives an object that acts on raw observations.
+
+from lfjax import policy
+pi = policy.load("runs/breakout-lf-...")      # seed 0, the acting head
+pi.reset()
+a = pi.act(obs)                               # greedy; pi.act(obs, epsilon=0.05, key=k)
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from lfjax.config import ConfigError, make_config
+
+
+class CheckpointError(ConfigError):
+    """A checkpoint that is missing, truncated or does not fit the run's config."""
+
+
+def _read_run(out_dir: str | Path):
+    out = Path(out_dir)
+    cfg_path, ck = out / "config.json", out / "checkpoint"
+    if not cfg_path.is_file():
+        raise CheckpointError(f"out={str(out)!r} holds no config.json: not an lfjax run directory")
+    if not (ck / "params.msgpack").is_file() or not (ck / "meta.json").is_file():
+        raise CheckpointError(f"out={str(out)!r} holds no checkpoint/params.msgpack + meta.json")
+    cfg = make_config(json.loads(cfg_path.read_text()))
+    meta = json.loads((ck / "meta.json").read_text())
+    if meta.get("agent") != cfg.agent or meta.get("env") != cfg.env:
+        raise CheckpointError(
+            f"checkpoint is for agent={meta.get('agent')} env={meta.get('env')}, "
+            f"config says agent={cfg.agent} env={cfg.env}"
+        )
+    return out, cfg, meta
+
+
+def load_params(out_dir: str | Path):
+    """(config, trainer, params with seeds on the leading axis) of a finished run."""
+    from flax import serialization
+
+    from lfjax.run import FORMAT_VERSION
+    from lfjax.train import make_trainer
+
+    out, cfg, meta = _read_run(out_dir)
+    if meta.get("format_version") != FORMAT_VERSION:
+        raise CheckpointError(
+            f"checkpoint format_version={meta.get('format_version')}; this lfjax reads {FORMAT_VERSION}"
+        )
+    trainer = make_trainer(cfg)
+    shapes = jax.eval_shape(jax.vmap(trainer.agent.init), jax.random.split(jax.random.key(0), cfg.num_seeds))
+    template = jax.tree.map(lambda s: np.zeros(s.shape, s.dtype), shapes)
+    data = (out / "checkpoint" / "params.msgpack").read_bytes()
+    try:
+        params = serialization.from_bytes(template, data)
+    except Exception as e:  # msgpack raises several types on truncated data
+        raise CheckpointError(
+            f"checkpoint {out / 'checkpoint' / 'params.msgpack'} is unreadable ({type(e).__name__})"
+        ) from None
+    for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(template), strict=True):
+        if np.shape(a) != np.shape(b):
+            raise CheckpointError(f"checkpoint shapes {np.shape(a)} do not fit this config's {np.shape(b)}")
+    return cfg, trainer, jax.tree.map(jnp.asarray, params)
+
+
+class Policy:
+    """Acts on raw observations, carrying its own recurrent context."""
+
+    def __init__(self, trainer, params, head: str = "act"):
+        if head not in trainer.head_names:
+            raise ConfigError(f"head={head!r} is not accepted; choose one of: {', '.join(trainer.head_names)}")
+        self.trainer = trainer
+        self.params = params
+        self.weights = jnp.asarray(trainer.heads[trainer.head_names.index(head)])
+        agent = trainer.agent
+        self._act = jax.jit(agent.act)
+        self.reset()
+
+    def reset(self) -> None:
+        """Call at an episode start: the context goes back to zeros."""
+        self.context = self.trainer.agent.init_context()
+
+    def q_values(self, obs) -> np.ndarray:
+        """``[C, A]`` every cell's Q-values; advances the context."""
+        obs = jnp.asarray(obs, jnp.float32).reshape(-1)
+        q, self.context = self._act(self.params, self.context, obs)
+        return np.asarray(q)
+
+    def act(self, obs, epsilon: float = 0.0, key: jax.Array | None = None) -> int:
+        q = self.q_values(obs)
+        if epsilon > 0:
+            if key is None:
+                raise ValueError("act(epsilon > 0) needs a key")
+            k1, k2 = jax.random.split(key)
+            if float(jax.random.uniform(k1)) < epsilon:
+                return int(jax.random.randint(k2, (), 0, q.shape[-1]))
+        return int(np.argmax(np.asarray(self.weights) @ q))
+
+
+def load(out_dir: str | Path, seed: int = 0, head: str = "act") -> Policy:
+    cfg, trainer, params = load_params(out_dir)
+    if not 0 <= seed < cfg.num_seeds:
+        raise ConfigError(f"seed={seed}: the run has seeds 0..{cfg.num_seeds - 1}")
+    return Policy(trainer, jax.tree.map(lambda x: x[seed], params), head)
