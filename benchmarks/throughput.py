@@ -29,7 +29,7 @@ from lfjax.agents import lf as lf_mod
 from lfjax.agents import make_agent
 from lfjax.config import make_config
 from lfjax.replay import Transition
-from lfjax.train import make_trainer, seed_keys, split_run_key
+from lfjax.train import make_trainer, seed_batched, seed_keys, split_run_key
 
 
 def timeit(fn, *args, repeats=5, inner=1):
@@ -121,11 +121,10 @@ def bench_vmap_vs_loop(layers, spec, repeats, batch=256):
 def bench_train(cfg, repeats=1, chunks=2):
     """Env steps per second of the harness's train chunks (after warm-up and compile)."""
     t = make_trainer(cfg)
-    keys = seed_keys(cfg.seed, cfg.num_seeds)
-    k_init, _ = jax.vmap(split_run_key)(keys)
-    state = jax.jit(jax.vmap(t.init))(k_init)
-    warm = jax.jit(jax.vmap(t.warmup_chunk, in_axes=(0, None)))
-    train = jax.jit(jax.vmap(t.train_chunk, in_axes=(0, None)))
+    fns = seed_batched(t)
+    k_init, _ = jax.vmap(split_run_key)(seed_keys(cfg.seed, cfg.num_seeds))
+    state = fns.init(k_init)
+    warm, train = fns.warmup_chunk, fns.train_chunk
     for c in range(t.shape.warmup_chunks):
         state, _ = warm(state, c)
     t0 = time.perf_counter()

@@ -139,21 +139,24 @@ AGENT_DEFAULTS: dict[str, dict] = {
 # measured return and time). Vectorised envs make acting cheap; one update of
 # a large batch every few env steps keeps the replay ratio near DQN's.
 _CPU_LF = dict(
-    total_steps=1_000_000,
+    total_steps=700_000,
     num_envs=16,
-    layers=(256, 128, 128),
+    layers=(128, 64, 64),
     lr=3e-4,
     batch_size=128,
     train_every=4,
     buffer_size=200_000,
     learning_starts=20_000,
-    target_update_every=2_000,
+    target_update_every=4_000,
+    double_q=True,
     eps_fraction=0.1,
 )
 
 PRESET_OVERRIDES: dict[tuple[str, str], dict] = {
     ("lf", "cpu"): _CPU_LF,
-    ("ad", "cpu"): dict(_CPU_LF, layers=(128, 96, 96)),
+    # AD's attention reads the whole cell input through 8 heads: ~5x the MACs of
+    # an LF cell of the same width, so the cpu preset narrows it and trains half as often.
+    ("ad", "cpu"): dict(_CPU_LF, layers=(64, 48, 48), train_every=8),
     ("dqn", "cpu"): _CPU_LF,
     ("dqn_minatar", "cpu"): dict(total_steps=1_000_000, eps_fraction=0.1),
     # Paper settings (DESIGN 1.1-1.3). LF: the ICLR network and 5M steps.
@@ -304,6 +307,11 @@ def make_config(overrides: dict | None = None, **kwargs) -> Config:
     values.update(AGENT_DEFAULTS[agent])
     values.update(PRESET_OVERRIDES.get((agent, preset), {}))
     values.update(user)
+    if "learning_starts" not in user:
+        # A preset's replay warm-up is sized for its own budget; a short run
+        # (total_steps=20000) still trains: at most a quarter of it is warm-up.
+        total = values.get("total_steps", Config.total_steps)
+        values["learning_starts"] = min(values.get("learning_starts", Config.learning_starts), total // 4)
     values["layers"] = tuple(values.get("layers", Config.layers))
     values["dqn_layers"] = tuple(values.get("dqn_layers", Config.dqn_layers))
     cfg = Config(**values)

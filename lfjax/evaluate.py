@@ -1,7 +1,9 @@
-"""``python -m lfjax.evaluate out=DIR [episodes=N] [epsilon=0.05] [seed=K]``.
+"""``python -m lfjax.evaluate out=DIR [episodes=N] [epsilon=0.05] [seed=K] [video=true]``.
 
 Evaluates a saved run under its own protocol: mean return per seed and per
 head (the acting policy, each cell alone, the mean of cells 0..i).
+``video=true`` also writes ``DIR/episode.gif``: one episode of seed 0's
+acting policy, rendered from the observation channels.
 """
 
 from __future__ import annotations
@@ -16,9 +18,11 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     try:
         kv = dict(a.split("=", 1) for a in argv if "=" in a)
-        bad = [a for a in argv if "=" not in a] + [k for k in kv if k not in ("out", "episodes", "epsilon", "seed")]
+        bad = [a for a in argv if "=" not in a] + [
+            k for k in kv if k not in ("out", "episodes", "epsilon", "seed", "video")
+        ]
         if bad:
-            raise ConfigError(f"unknown argument {bad[0]!r}; accepted: out=DIR episodes=N epsilon=X seed=K")
+            raise ConfigError(f"unknown argument {bad[0]!r}; accepted: out=DIR episodes=N epsilon=X seed=K video=true")
         if "out" not in kv:
             raise ConfigError("out=DIR is required (a run directory written by python -m lfjax.train)")
         import dataclasses
@@ -50,7 +54,69 @@ def main(argv: list[str] | None = None) -> int:
     for name, vals in result.items():
         print(f"{name:>10}: " + " ".join(f"{v:8.2f}" for v in vals) + f"   mean {np.mean(vals):.2f}")
     print(json.dumps({"episodes": episodes, "epsilon": epsilon, "return_per_head": result}))
+    if kv.get("video", "false").lower() in ("1", "true", "yes"):
+        path = write_gif(kv["out"], trainer, jax.tree.map(lambda x: x[0], params), epsilon, seed)
+        print(f"wrote {path}")
     return 0
+
+
+PALETTE = [
+    (230, 60, 60),
+    (60, 160, 230),
+    (250, 200, 40),
+    (90, 200, 90),
+    (200, 90, 220),
+    (250, 140, 40),
+    (40, 220, 200),
+    (180, 180, 180),
+    (250, 250, 250),
+    (120, 80, 40),
+]
+
+
+def render(obs, shape, scale: int = 16):
+    """An RGB frame from a flat observation: MinAtar channels get a colour each."""
+    import numpy as np
+
+    if len(shape) != 3:  # classic control: a bar per observation entry
+        x = np.clip((np.asarray(obs) + 3) / 6, 0, 1)
+        img = np.zeros((8, len(x) * 8, 3), np.uint8)
+        for i, v in enumerate(x):
+            img[8 - max(1, int(v * 8)) :, i * 8 : i * 8 + 7] = PALETTE[i % len(PALETTE)]
+        return np.kron(img, np.ones((scale // 2, scale // 2, 1), np.uint8))
+    grid = np.asarray(obs).reshape(shape)
+    img = np.zeros(shape[:2] + (3,), np.uint8)
+    for c in range(shape[2]):
+        img[grid[..., c] > 0] = PALETTE[c % len(PALETTE)]
+    return np.kron(img, np.ones((scale, scale, 1), np.uint8))
+
+
+def write_gif(out_dir, trainer, params, epsilon, seed, max_steps: int = 2000):
+    from pathlib import Path
+
+    import jax
+    from PIL import Image
+
+    from lfjax.policy import Policy
+
+    env = trainer.env
+    pi = Policy(trainer, params)
+    step = jax.jit(env.env.step)
+    key = jax.random.key(seed)
+    key, k = jax.random.split(key)
+    obs, state = env.env.reset(k, env.params)
+    frames = [render(obs, env.obs_shape)]
+    for _ in range(max_steps):
+        key, k_act, k_env = jax.random.split(key, 3)
+        a = pi.act(obs, epsilon=epsilon, key=k_act)
+        obs, state, _, term, trunc, info = step(k_env, state, a, env.params)
+        frames.append(render(info["final_observation"], env.obs_shape))
+        if bool(term) or bool(trunc):
+            break
+    path = Path(out_dir) / "episode.gif"
+    imgs = [Image.fromarray(f) for f in frames]
+    imgs[0].save(path, save_all=True, append_images=imgs[1:], duration=60, loop=0)
+    return path
 
 
 if __name__ == "__main__":

@@ -73,13 +73,21 @@ def prepare_out_dir(cfg: Config) -> Path:
 class MetricsWriter:
     """``metrics.csv``: one row per (seed, chunk), appended as chunks finish."""
 
-    def __init__(self, path: Path, num_cells: int):
+    def __init__(self, path: Path, num_cells: int, keep_rows: int | None = None):
+        """``keep_rows``: resume, keeping that many data rows (those of the checkpoint)."""
         self.cols = ["seed", "env_steps", "episodes", "return_mean", "length_mean", "epsilon"]
         self.cols += [f"loss_cell{i}" for i in range(num_cells)]
         self.cols += [f"q_mean_cell{i}" for i in range(num_cells)]
-        self.f = open(path, "w", newline="")
-        self.w = csv.writer(self.f)
-        self.w.writerow(self.cols)
+        if keep_rows is None:
+            self.f = open(path, "w", newline="")
+            self.w = csv.writer(self.f)
+            self.w.writerow(self.cols)
+        else:
+            lines = path.read_text().splitlines(keepends=True) if path.exists() else []
+            kept = lines[: 1 + keep_rows] if lines else [",".join(self.cols) + "\n"]
+            atomic_write_text(path, "".join(kept))
+            self.f = open(path, "a", newline="")
+            self.w = csv.writer(self.f)
 
     def write(self, m, seeds: range) -> None:
         m = {k: np.asarray(v) for k, v in m._asdict().items()}
@@ -113,6 +121,72 @@ def save_params(out: Path, params, cfg: Config, trainer) -> None:
     atomic_write_text(ck / "meta.json", json.dumps(meta, indent=2))
 
 
+class Diverged(RuntimeError):
+    """A NaN or inf in a loss or parameter; the message names seeds, cells and step."""
+
+
+def save_state(out: Path, state, chunk: int) -> None:
+    """The whole training state after ``chunk`` chunks, in one atomic file.
+
+    The chunk count is inside the payload, so a crash between two writes can
+    never pair a state with the wrong position.
+    """
+    import jax
+    from flax import serialization
+
+    host = state._replace(key=jax.random.key_data(state.key))
+    payload = {"format_version": FORMAT_VERSION, "chunk": chunk, "state": host}
+    (out / "checkpoint").mkdir(exist_ok=True)
+    _atomic_write_bytes(out / "checkpoint" / "state.msgpack", serialization.to_bytes(payload))
+
+
+def load_state(out: Path, template):
+    """(state, chunks done) from ``out/checkpoint/state.msgpack``; ``template`` is a fresh state."""
+    import jax
+    from flax import serialization
+
+    from lfjax.policy import CheckpointError
+
+    path = out / "checkpoint" / "state.msgpack"
+    if not path.is_file():
+        raise CheckpointError(f"resume={str(out)!r}: no checkpoint/state.msgpack (run with checkpoint_every=N)")
+    host = template._replace(key=jax.random.key_data(template.key))
+    target = {"format_version": FORMAT_VERSION, "chunk": 0, "state": host}
+    try:
+        payload = serialization.from_bytes(target, path.read_bytes())
+    except Exception as e:  # truncated or foreign files raise many types
+        raise CheckpointError(f"checkpoint {path} is unreadable ({type(e).__name__}); it may be truncated") from None
+    if int(payload["format_version"]) != FORMAT_VERSION:
+        raise CheckpointError(
+            f"checkpoint format_version={payload['format_version']}; this lfjax reads {FORMAT_VERSION}"
+        )
+    got = payload["state"]
+    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(host), strict=True):
+        if np.shape(a) != np.shape(b):
+            raise CheckpointError(f"checkpoint {path} does not fit this config (array {np.shape(a)} vs {np.shape(b)})")
+    state = jax.tree.map(lambda x: jax.numpy.asarray(x), got)
+    return state._replace(key=jax.random.wrap_key_data(state.key)), int(payload["chunk"])
+
+
+def check_finite(m, state, step: int) -> None:
+    """Raise :class:`Diverged` if a loss or parameter of any seed is NaN or inf."""
+    import jax
+
+    loss = np.asarray(m.loss)  # [N, C]
+    bad_loss = ~np.isfinite(loss)
+    bad_params = np.zeros(loss.shape[0], bool)
+    for leaf in jax.tree.leaves(state.params):
+        a = np.asarray(leaf).reshape(loss.shape[0], -1)
+        bad_params |= ~np.isfinite(a).all(axis=1)
+    if bad_loss.any() or bad_params.any():
+        seeds = sorted(set(np.nonzero(bad_loss.any(1) | bad_params)[0].tolist()))
+        cells = sorted(set(np.nonzero(bad_loss.any(0))[0].tolist()))
+        raise Diverged(
+            f"diverged at env step {step}: non-finite loss or parameters in seed(s) {seeds}"
+            + (f", cell(s) {cells}" if cells else "")
+        )
+
+
 def _fmt(x: float) -> str:
     return "nan" if not np.isfinite(x) else f"{x:.2f}"
 
@@ -122,15 +196,16 @@ def _fmt(x: float) -> str:
 # ---------------------------------------------------------------------------
 
 
-def run(cfg: Config, out: Path) -> dict:
+def run(cfg: Config, out: Path, resume: bool = False) -> dict:
     import jax
 
-    from lfjax.train import make_trainer, seed_keys, split_run_key
+    from lfjax.train import make_trainer, seed_batched, seed_keys, split_run_key
 
     t_start = time.time()
     trainer = make_trainer(cfg)
     shape = trainer.shape
-    atomic_write_text(out / "config.json", cfg.to_json())
+    if not resume:
+        atomic_write_text(out / "config.json", cfg.to_json())
     agent = trainer.agent
     print(
         f"lfjax: env={cfg.env} ({trainer.env.name}) agent={cfg.agent} preset={cfg.preset} "
@@ -147,17 +222,22 @@ def run(cfg: Config, out: Path) -> dict:
 
     keys = seed_keys(cfg.seed, cfg.num_seeds)
     k_init, k_eval = jax.vmap(split_run_key)(keys)
-    state = jax.jit(jax.vmap(trainer.init))(k_init)
-    warm = jax.jit(jax.vmap(trainer.warmup_chunk, in_axes=(0, None)))
-    train = jax.jit(jax.vmap(trainer.train_chunk, in_axes=(0, None)))
-    writer = MetricsWriter(out / "metrics.csv", agent.num_cells)
+    fns = seed_batched(trainer)
+    state = fns.init(k_init)
+    start = 0
+    if resume:
+        state, start = load_state(out, state)
+        print(f"lfjax: resuming {out} after {start * shape.chunk_steps} env steps", flush=True)
+    writer = MetricsWriter(out / "metrics.csv", agent.num_cells, keep_rows=start * cfg.num_seeds if resume else None)
     seeds = range(cfg.num_seeds)
     last_return = np.full(cfg.num_seeds, np.nan)
+    ck_every = max(1, cfg.checkpoint_every // shape.chunk_steps) if cfg.checkpoint_every else 0
 
     from tqdm import tqdm
 
     bar = tqdm(
         total=shape.total_steps,
+        initial=start * shape.chunk_steps,
         unit="step",
         unit_scale=True,
         disable=not cfg.progress,
@@ -166,30 +246,43 @@ def run(cfg: Config, out: Path) -> dict:
         dynamic_ncols=True,
     )
     t_train = time.time()
+    c = start
     try:
-        for c in range(shape.num_chunks):
-            state, m = (warm if c < shape.warmup_chunks else train)(state, c)
+        for c in range(start, shape.num_chunks):
+            new_state, m = (fns.warmup_chunk if c < shape.warmup_chunks else fns.train_chunk)(state, c)
             jax.block_until_ready(m)
-            writer.write(m, seeds)
+            if c >= shape.warmup_chunks:
+                check_finite(m, new_state, (c + 1) * shape.chunk_steps)
+            writer.write(m, seeds)  # before the state moves on: resume trims rows past the checkpoint
+            state = new_state
+            if ck_every and (c + 1) % ck_every == 0 and c + 1 < shape.num_chunks:
+                save_state(out, state, c + 1)
             r = np.asarray(m.return_mean)
             last_return = np.where(np.isfinite(r), r, last_return)
             bar.update(shape.chunk_steps)
-            bar.set_postfix_str(
-                f"return {_fmt(float(np.nanmean(last_return)) if np.isfinite(last_return).any() else np.nan)}"
-            )
+            ret = float(np.nanmean(last_return)) if np.isfinite(last_return).any() else np.nan
+            bar.set_postfix_str(f"return {_fmt(ret)}")
     except KeyboardInterrupt:
         bar.close()
         writer.close()
+        # the state after the last finished chunk: resume continues from there
+        save_state(out, state, c)
         save_params(out, state.params, cfg, trainer)
-        print(f"lfjax: interrupted; metrics and the last parameters are in {out}", file=sys.stderr)
+        print(f"lfjax: interrupted; checkpoint, metrics and parameters are in {out} (resume={out})", file=sys.stderr)
+        raise
+    except Diverged:
+        bar.close()
+        writer.close()
         raise
     bar.close()
     writer.close()
     train_seconds = time.time() - t_train
     save_params(out, state.params, cfg, trainer)
+    if ck_every:
+        save_state(out, state, shape.num_chunks)
 
     t_eval = time.time()
-    ev = jax.jit(jax.vmap(trainer.evaluate))(state.params, k_eval)
+    ev = fns.evaluate(state.params, k_eval)
     returns = np.asarray(ev.returns)  # [N, P, episodes]
     eval_seconds = time.time() - t_eval
     per_head = {name: [float(x) for x in returns[:, p].mean(-1)] for p, name in enumerate(trainer.head_names)}
@@ -226,23 +319,53 @@ def run(cfg: Config, out: Path) -> dict:
     return summary
 
 
+RESUME_KEYS = {"resume", "progress"}  # what may accompany resume=DIR
+
+
+def resume_config(overrides: dict) -> tuple[Config, Path]:
+    out = Path(overrides["resume"])
+    extra = sorted(set(overrides) - RESUME_KEYS)
+    if extra:
+        raise ConfigError(
+            f"resume={str(out)!r} continues that run's own config; drop {', '.join(extra)} "
+            "(accepted with resume: progress)"
+        )
+    path = out / "config.json"
+    if not path.is_file():
+        raise ConfigError(f"resume={str(out)!r}: no config.json there (not an lfjax run directory)")
+    saved = json.loads(path.read_text())
+    saved.update({k: v for k, v in overrides.items() if k == "progress"}, resume=str(out), out=str(out))
+    return make_config(saved), out
+
+
 def run_cli(argv: list[str]) -> int:
     if any(a in ("-h", "--help", "help") for a in argv):
         print(USAGE)
         return 0
     try:
-        cfg = make_config(parse_overrides(argv))
+        overrides = parse_overrides(argv)
+        if overrides.get("resume"):
+            cfg, out = resume_config(overrides)
+        else:
+            cfg, out = make_config(overrides), None
         run_shape(cfg)
         from lfjax.agents import make_agent
         from lfjax.envs import make_env
 
         make_agent(cfg, make_env(cfg.env, cfg.sticky_prob, cfg.max_episode_steps))
-        out = prepare_out_dir(cfg)
+        if out is None:
+            out = prepare_out_dir(cfg)
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     try:
-        run(cfg, out)
+        run(cfg, out, resume=bool(cfg.resume))
     except KeyboardInterrupt:
         return 130
+    except ConfigError as e:  # e.g. a bad checkpoint found on resume
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except Diverged as e:
+        print(f"error: {e}; metrics so far and the last good checkpoint (if any) are in {out}", file=sys.stderr)
+        return 3
     return 0

@@ -343,6 +343,25 @@ def seed_keys(seed: int, num_seeds: int) -> jax.Array:
     return jnp.stack([jax.random.fold_in(base, i) for i in range(num_seeds)])
 
 
+class SeedBatched(NamedTuple):
+    """The trainer's functions, ``jit(vmap(...))`` over a leading seed axis."""
+
+    init: Any  # keys [N] -> TrainState [N]
+    warmup_chunk: Any  # (TrainState [N], chunk index) -> (TrainState, ChunkMetrics [N])
+    train_chunk: Any
+    evaluate: Any  # (params [N], keys [N]) -> EvalResult [N]
+
+
+def seed_batched(t: Trainer) -> SeedBatched:
+    """What a driver (the CLI, the benchmarks) calls chunk by chunk."""
+    return SeedBatched(
+        init=jax.jit(jax.vmap(t.init)),
+        warmup_chunk=jax.jit(jax.vmap(t.warmup_chunk, in_axes=(0, None))),
+        train_chunk=jax.jit(jax.vmap(t.train_chunk, in_axes=(0, None))),
+        evaluate=jax.jit(jax.vmap(t.evaluate)),
+    )
+
+
 def make_train(cfg: Config, env: envs.EnvSpec | None = None):
     """``train(key) -> TrainOutput``: the whole run, pure, one scan per phase."""
     t = make_trainer(cfg, env)

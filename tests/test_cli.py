@@ -151,11 +151,15 @@ def test_saved_policy_loads_and_plays(smoke_run):
 def test_evaluate_cli(smoke_run):
     out, _ = smoke_run
     res = subprocess.run(
-        [sys.executable, "-m", "lfjax.evaluate", f"out={out}", "episodes=2"], capture_output=True, text=True
+        [sys.executable, "-m", "lfjax.evaluate", f"out={out}", "episodes=2", "video=true"], capture_output=True, text=True
     )
     assert res.returncode == 0, res.stderr
     result = json.loads(res.stdout.strip().splitlines()[-1])
     assert set(result["return_per_head"]) == {"act", "cell0", "cell1", "mean0-1"}
     assert len(result["return_per_head"]["act"]) == 2
+    from PIL import Image
+
+    gif = Image.open(out / "episode.gif")
+    assert gif.n_frames >= 2 and gif.size == (160, 160)  # 10x10 MinAtar grid, 16 px a cell
     res = subprocess.run([sys.executable, "-m", "lfjax.evaluate", "out=/nonexistent"], capture_output=True, text=True)
     assert res.returncode == 2 and res.stderr.startswith("error: ") and "Traceback" not in res.stderr

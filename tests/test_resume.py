@@ -1,0 +1,117 @@
+"""Checkpoints and exact resume, SIGKILL/SIGINT fault injection, divergence guard."""
+
+import csv
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from tests.test_cli import run_cli
+
+RUN = [
+    "env=cartpole",
+    "total_steps=24000",
+    "learning_starts=1000",
+    "num_envs=4",
+    "layers=[16,8]",
+    "batch_size=16",
+    "buffer_size=4000",
+    "eval_episodes=2",
+    "eval_max_steps=100",
+    "log_interval=1000",
+    "num_seeds=2",
+    "progress=false",
+]
+
+
+def start(out, *extra):
+    return subprocess.Popen(
+        [sys.executable, "-m", "lfjax.train", *RUN, f"out={out}", *extra],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+
+
+def rows(out):
+    return list(csv.reader(open(out / "metrics.csv")))
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    out = tmp_path_factory.mktemp("ref") / "run"
+    res = run_cli(*RUN, f"out={out}", "checkpoint_every=4000")
+    assert res.returncode == 0, res.stderr
+    return out
+
+
+def wait_for(pred, proc, timeout=300):
+    t0 = time.time()
+    while not pred():
+        assert proc.poll() is None, f"run ended before the fault could be injected: {proc.communicate()}"
+        assert time.time() - t0 < timeout
+        time.sleep(0.02)
+
+
+def test_sigkill_then_resume_is_exact(reference, tmp_path):
+    out = tmp_path / "run"
+    proc = start(out, "checkpoint_every=4000")
+    wait_for(lambda: (out / "checkpoint" / "state.msgpack").exists(), proc)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert proc.returncode == -signal.SIGKILL
+    res = run_cli(f"resume={out}", "progress=false")
+    assert res.returncode == 0, res.stderr
+    assert "resuming" in res.stdout
+    # every step exactly once, and the same numbers as the uninterrupted run
+    got, want = rows(out), rows(reference)
+    assert [r[:2] for r in got] == [r[:2] for r in want]
+    assert got == want
+    assert (out / "summary.json").read_text().count("final_return") >= 1
+    a = (out / "checkpoint" / "params.msgpack").read_bytes()
+    b = (reference / "checkpoint" / "params.msgpack").read_bytes()
+    assert a == b
+
+
+def test_sigint_writes_a_checkpoint_and_resumes(reference, tmp_path):
+    out = tmp_path / "run"
+    proc = start(out)  # no periodic checkpoints: only Ctrl-C writes one
+    wait_for(lambda: (out / "metrics.csv").exists() and len(rows(out)) > 9, proc)
+    os.kill(proc.pid, signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    assert "interrupted" in err and "Traceback" not in err
+    assert (out / "checkpoint" / "state.msgpack").exists()
+    res = run_cli(f"resume={out}", "progress=false")
+    assert res.returncode == 0, res.stderr
+    assert rows(out) == rows(reference)
+
+
+def test_divergence_stops_with_seed_and_step(tmp_path):
+    out = tmp_path / "run"
+    res = run_cli(*RUN, f"out={out}", "lr=1e30", "total_steps=4000")
+    assert res.returncode == 3, res.stderr
+    line = res.stderr.strip().splitlines()[-1]
+    assert line.startswith("error: diverged at env step") and "seed(s) [0, 1]" in line, line
+    assert "Traceback" not in res.stderr
+    assert (out / "metrics.csv").exists()
+
+
+def test_bad_resume_inputs(reference, tmp_path):
+    res = run_cli(f"resume={tmp_path / 'nothing'}")
+    assert res.returncode == 2 and "no config.json" in res.stderr
+    res = run_cli(f"resume={reference}", "lr=0.1")
+    assert res.returncode == 2 and "drop lr" in res.stderr
+    # a truncated checkpoint is refused with a clear line
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "config.json").write_text((reference / "config.json").read_text())
+    (bad / "checkpoint").mkdir()
+    data = (reference / "checkpoint" / "state.msgpack").read_bytes()
+    (bad / "checkpoint" / "state.msgpack").write_bytes(data[: len(data) // 3])
+    res = run_cli(f"resume={bad}", "progress=false")
+    assert res.returncode == 2, res.stderr
+    assert "unreadable" in res.stderr and "Traceback" not in res.stderr
