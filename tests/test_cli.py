@@ -154,7 +154,7 @@ def test_evaluate_cli(smoke_run):
         [sys.executable, "-m", "lfjax.evaluate", f"out={out}", "episodes=2", "video=true"], capture_output=True, text=True
     )
     assert res.returncode == 0, res.stderr
-    result = json.loads(res.stdout.strip().splitlines()[-1])
+    result = json.loads(next(ln for ln in res.stdout.splitlines() if ln.startswith("{")))
     assert set(result["return_per_head"]) == {"act", "cell0", "cell1", "mean0-1"}
     assert len(result["return_per_head"]["act"]) == 2
     from PIL import Image
