@@ -314,7 +314,10 @@ def make_trainer(cfg: Config, env: envs.EnvSpec | None = None) -> Trainer:
             c = jax.lax.while_loop(cond, body, init)
             return c[3], c[4], jnp.logical_not(c[5])
 
-        ret, length, capped = jax.vmap(run_head)(eval_heads, jax.random.split(key, eval_heads.shape[0]))
+        # One key for every head (common random numbers): heads that are the same
+        # policy (the acting head and the top cell, under act_on=top) get the same
+        # episodes, and differences between heads are the policies', not the dice's.
+        ret, length, capped = jax.vmap(run_head, in_axes=(0, None))(eval_heads, key)
         return EvalResult(returns=ret, lengths=length, capped=capped)
 
     return Trainer(
