@@ -224,8 +224,8 @@ def main(argv=None):
         for agent in ("lf", "dqn"):
             cfg = make_config(agent=agent, env=env, progress=False, **tiny)
             if not q:
-                cfg = make_config(dict(cfg.to_dict(), log_interval=16_000))
-            res["train"].append(bench_train(cfg))
+                cfg = make_config(dict(cfg.to_dict(), log_interval=8_000))
+            res["train"].append(bench_train(cfg, chunks=1))
             print(res["train"][-1], flush=True)
     res["env_alone"] = [
         bench_env_alone(e, steps=200 if q else 2000) for e in (("breakout",) if q else ("breakout", "seaquest"))
@@ -279,7 +279,7 @@ def main(argv=None):
             ("ad reference settings (batch 512, burn-in 10)", {}, 11.5),
             ("ad reference settings, stored activations", dict(context="stored"), 11.5),
             ("ad reference settings at batch 32", dict(batch_size=32), 54.0),
-            ("dqn_minatar paper settings", dict(agent="dqn_minatar", layers=(400, 200, 200)), 316.0),
+            ("dqn_minatar paper settings", dict(agent="dqn_minatar", batch_size=32, train_every=1, log_interval=1000), 316.0),
         ):
             cfg = make_config(dict(ad_ref, **over))
             r = bench_train(cfg, chunks=1)

@@ -87,7 +87,7 @@ class Config:
     context: str = "stored"  # how a sampled transition gets h_{t-1}
     context_len: int = 10  # burn-in steps when context=burn_in
     # ---- evaluation, logging, outputs -------------------------------------
-    eval_episodes: int = 32
+    eval_episodes: int = 64
     eval_epsilon: float = 0.05
     eval_max_steps: int = 20_000  # per-episode safety cap during evaluation
     eval_per_cell: bool = True  # also evaluate each cell alone and means of cells 1..i
@@ -150,6 +150,11 @@ _CPU_LF = dict(
     target_update_every=4_000,
     double_q=True,
     eps_fraction=0.1,
+    # Act on the mean of the cells' Q-values (AD's average_predictions): on
+    # Breakout the top cell alone evaluated at 8.8-12.8 after this budget while
+    # the mean of the cells of the same network gave 16.4-16.7 (two runs with
+    # act_on=top, see README); the cells still learn only from their own losses.
+    act_on="mean",
 )
 
 PRESET_OVERRIDES: dict[tuple[str, str], dict] = {

@@ -138,7 +138,9 @@ def test_smoke_every_agent(agent, env):
 def test_heads_share_evaluation_episodes():
     # act_on=top: the acting head is the top cell's head, so with common random
     # numbers their evaluation returns are identical, episode by episode.
-    cfg = tiny_cfg(agent="lf", layers=(8, 8), total_steps=1200, learning_starts=400, log_interval=400, eval_episodes=4)
+    cfg = tiny_cfg(
+        agent="lf", act_on="top", layers=(8, 8), total_steps=1200, learning_starts=400, log_interval=400, eval_episodes=4
+    )
     out = jax.jit(make_train(cfg))(jax.random.key(0))
     names = ("act", "cell0", "cell1", "mean0-1")
     ret = np.asarray(out.eval.returns)
