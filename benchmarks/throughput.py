@@ -279,7 +279,11 @@ def main(argv=None):
             ("ad reference settings (batch 512, burn-in 10)", {}, 11.5),
             ("ad reference settings, stored activations", dict(context="stored"), 11.5),
             ("ad reference settings at batch 32", dict(batch_size=32), 54.0),
-            ("dqn_minatar paper settings", dict(agent="dqn_minatar", batch_size=32, train_every=1, log_interval=1000), 316.0),
+            (
+                "dqn_minatar paper settings",
+                dict(agent="dqn_minatar", batch_size=32, train_every=1, log_interval=1000),
+                316.0,
+            ),
         ):
             cfg = make_config(dict(ad_ref, **over))
             r = bench_train(cfg, chunks=1)

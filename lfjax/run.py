@@ -213,6 +213,13 @@ def run(cfg: Config, out: Path, resume: bool = False) -> dict:
         f"cells={agent.num_cells} out={out}",
         flush=True,
     )
+    from lfjax.accounting import accounting, lf_accounting
+
+    acc = accounting(cfg, trainer.env)
+    matched = None
+    if cfg.agent == "dqn":
+        matched = lf_accounting(cfg, trainer.env.obs_dim, trainer.env.num_actions).num_params
+        print(f"lfjax: dqn has {agent.num_params} parameters, the LF net it is matched to {matched}", flush=True)
     if shape.total_steps != cfg.total_steps:
         print(
             f"lfjax: total_steps rounded to {shape.total_steps} "
@@ -300,6 +307,9 @@ def run(cfg: Config, out: Path, resume: bool = False) -> dict:
         eval_capped_episodes=int(np.asarray(ev.capped).sum()),
         eval_return_per_head=per_head,
         num_params=agent.num_params,
+        num_params_lf_matched=matched,
+        forward_macs=acc.forward_macs,
+        update_macs=acc.update_macs,
         # env steps of all seeds per second of training (compile included)
         steps_per_second=shape.total_steps * cfg.num_seeds / train_seconds,
         wall_seconds=time.time() - t_start,

@@ -139,7 +139,13 @@ def test_heads_share_evaluation_episodes():
     # act_on=top: the acting head is the top cell's head, so with common random
     # numbers their evaluation returns are identical, episode by episode.
     cfg = tiny_cfg(
-        agent="lf", act_on="top", layers=(8, 8), total_steps=1200, learning_starts=400, log_interval=400, eval_episodes=4
+        agent="lf",
+        act_on="top",
+        layers=(8, 8),
+        total_steps=1200,
+        learning_starts=400,
+        log_interval=400,
+        eval_episodes=4,
     )
     out = jax.jit(make_train(cfg))(jax.random.key(0))
     names = ("act", "cell0", "cell1", "mean0-1")

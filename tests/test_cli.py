@@ -55,6 +55,7 @@ def test_smoke_run_writes_every_output(smoke_run):
         "steps_per_second",
         "wall_seconds",
         "num_params",
+        "update_macs",
     ):
         assert key in summary, key
     assert summary["total_steps"] == 3000 and summary["num_seeds"] == 2
@@ -151,7 +152,9 @@ def test_saved_policy_loads_and_plays(smoke_run):
 def test_evaluate_cli(smoke_run):
     out, _ = smoke_run
     res = subprocess.run(
-        [sys.executable, "-m", "lfjax.evaluate", f"out={out}", "episodes=2", "video=true"], capture_output=True, text=True
+        [sys.executable, "-m", "lfjax.evaluate", f"out={out}", "episodes=2", "video=true"],
+        capture_output=True,
+        text=True,
     )
     assert res.returncode == 0, res.stderr
     result = json.loads(next(ln for ln in res.stdout.splitlines() if ln.startswith("{")))
