@@ -3,9 +3,11 @@
 Times one replay write per vectorised env step inside ``lax.scan`` (as the
 harness does), vmapped over 2 seeds, for: flashbax's env-major trajectory
 buffer (if installed), an env-major ``[E, T]`` layout, and lfjax's
-time-major layout written with a batched and with an unbatched index.
+time-major layout written with a batched and with an unbatched index; with
+the buffer donated to the jitted call (default) or not (``--no-donate``, as
+lfjax's CLI calls its chunks).
 
-    python -m benchmarks.replay_layout [--transitions 200000] [--steps 100]
+    python -m benchmarks.replay_layout [--no-donate] [--transitions 200000] [--steps 50]
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ import jax.numpy as jnp
 
 
 def _time(fn, state, steps):
+    """ms per write, amortised over one call of ``steps`` writes."""
     out = fn(state)
     jax.block_until_ready(out)
     t0 = time.perf_counter()
@@ -32,7 +35,9 @@ def main(argv=None):
     ap.add_argument("--transitions", type=int, default=200_000)
     ap.add_argument("--steps", type=int, default=100)
     ap.add_argument("--envs", type=int, default=16)
+    ap.add_argument("--no-donate", action="store_true", help="as the harness calls its chunks: no donation")
     args = ap.parse_args(argv)
+    donate = () if args.no_donate else 0
     E, T, N, S = args.envs, args.transitions // args.envs, 2, args.steps
     item = {"obs": jnp.ones((E, 400), jnp.uint8), "ctx": jnp.ones((E, 3, 256), jnp.float32)}
     results = {}
@@ -50,15 +55,19 @@ def main(argv=None):
     def time_major(data, t):
         return jax.tree.map(lambda d, x: jax.lax.dynamic_update_index_in_dim(d, x, t % T, 0), data, item)
 
-    em = jax.tree.map(lambda x: jnp.zeros((N, E, T, *x.shape[1:]), x.dtype), item)
-    tm = jax.tree.map(lambda x: jnp.zeros((N, T, E, *x.shape[1:]), x.dtype), item)
+    def em():
+        return jax.tree.map(lambda x: jnp.zeros((N, E, T, *x.shape[1:]), x.dtype), item)
+
+    def tm():  # a fresh buffer per variant: the timed functions donate theirs
+        return jax.tree.map(lambda x: jnp.zeros((N, T, E, *x.shape[1:]), x.dtype), item)
+
     # batched index: the write position lives in each seed's carry
-    f = jax.jit(jax.vmap(lambda d, t: scan_writes(env_major, d, t)))
-    results["env_major_batched_index"] = _time(lambda s: f(s, jnp.zeros(N, jnp.int32)), em, S)
-    f = jax.jit(jax.vmap(lambda d, t: scan_writes(time_major, d, t)))
-    results["time_major_batched_index"] = _time(lambda s: f(s, jnp.zeros(N, jnp.int32)), tm, S)
-    f = jax.jit(jax.vmap(lambda d, t: scan_writes(time_major, d, t), in_axes=(0, None)))
-    results["time_major_unbatched_index (lfjax)"] = _time(lambda s: f(s, jnp.int32(0)), tm, S)
+    f = jax.jit(jax.vmap(lambda d, t: scan_writes(env_major, d, t)), donate_argnums=donate)
+    results["env_major_batched_index"] = _time(lambda s: f(s, jnp.zeros(N, jnp.int32)), em(), S)
+    f = jax.jit(jax.vmap(lambda d, t: scan_writes(time_major, d, t)), donate_argnums=donate)
+    results["time_major_batched_index"] = _time(lambda s: f(s, jnp.zeros(N, jnp.int32)), tm(), S)
+    f = jax.jit(jax.vmap(lambda d, t: scan_writes(time_major, d, t), in_axes=(0, None)), donate_argnums=donate)
+    results["time_major_unbatched_index (lfjax)"] = _time(lambda s: f(s, jnp.int32(0)), tm(), S)
     try:
         import flashbax as fbx
 
@@ -78,7 +87,7 @@ def main(argv=None):
 
             return jax.lax.scan(body, s, None, S)[0]
 
-        results["flashbax_trajectory_buffer"] = _time(jax.jit(jax.vmap(fb)), st, S)
+        results["flashbax_trajectory_buffer"] = _time(jax.jit(jax.vmap(fb), donate_argnums=donate), st, S)
     except ImportError:
         results["flashbax_trajectory_buffer"] = None
     print(

@@ -8,11 +8,15 @@ uniformly over (end time, env) among windows that hold only valid data and
 do not cross the write head. Episode boundaries inside a window are handled
 by ``is_first`` (the context is zeroed there).
 
-Why our own and not flashbax: flashbax's trajectory buffer stores
-``[E, T, ...]`` (env-major); on XLA's CPU backend its per-step write inside
-``lax.scan`` is not done in place, so each env step copies the whole buffer
-(``python -m benchmarks.replay_layout`` on the 2-core CPU: ~50 ms per step
-at 200k transitions, against well under 1 ms for a time-major ``.at[t].set``).
+Why our own and not flashbax: flashbax's trajectory buffer is env-major
+(``[E, T, ...]``). The CLI's chunk functions do not donate their input state
+(the driver keeps the pre-chunk state for a Ctrl-C checkpoint), and without
+donation XLA's CPU backend copied an env-major buffer on every in-scan write:
+``python -m benchmarks.replay_layout --no-donate`` measured 32-55 ms per step
+at 200k transitions (flashbax 18-58 ms; two runs) against 7.5-15 ms for the
+time-major layout (one copy per call, amortised over 50 steps). With
+donation every layout writes in ~0.03 ms (the same benchmark without the
+flag), so donating the state is the next speed-up to take.
 
 Terminal handling: ``next_obs`` is gymnax's ``info["final_observation"]``
 (the pre-reset observation), and the TD target masks with ``terminated``,
@@ -27,8 +31,8 @@ import chex
 import jax
 import jax.numpy as jnp
 
-# float32, not bfloat16: XLA's CPU backend converts a bfloat16 buffer to f32 and
-# back on every write (~200 ms per step at 200k transitions).
+# float32, not bfloat16: in a first measurement (not donated, batched index) a
+# bfloat16 buffer cost ~200 ms per write at 200k transitions on XLA CPU.
 CONTEXT_DTYPE = jnp.float32
 
 
@@ -53,9 +57,9 @@ class Buffer(NamedTuple):
 
     The write position is not part of the state: callers pass ``t``, the
     number of vectorised steps written so far, as an *unbatched* value (the
-    harness derives it from its scan counters). Under ``vmap`` over seeds an
-    unbatched index keeps the write a ``dynamic_update_slice`` done in place;
-    a batched one becomes a scatter that XLA's CPU backend does by copying.
+    harness derives it from its scan counters), so that under ``vmap`` over
+    seeds the write stays a ``dynamic_update_slice`` rather than a batched
+    scatter (measured a little faster: benchmarks.replay_layout).
     """
 
     capacity: int  # T, time slots per env
