@@ -22,6 +22,21 @@ class CheckpointError(ConfigError):
     """A checkpoint that is missing, truncated or does not fit the run's config."""
 
 
+def restore_msgpack(path: Path, target):
+    """``target``-shaped pytree from a flax-msgpack file; :class:`CheckpointError`
+    if the file is unreadable (truncated, foreign) or its arrays do not fit."""
+    from flax import serialization
+
+    try:
+        got = serialization.from_bytes(target, path.read_bytes())
+    except Exception as e:  # msgpack raises several types on truncated data
+        raise CheckpointError(f"checkpoint {path} is unreadable ({type(e).__name__}); it may be truncated") from None
+    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(target), strict=True):
+        if np.shape(a) != np.shape(b):
+            raise CheckpointError(f"checkpoint {path} does not fit this config (array {np.shape(a)} vs {np.shape(b)})")
+    return got
+
+
 def _read_run(out_dir: str | Path):
     out = Path(out_dir)
     cfg_path, ck = out / "config.json", out / "checkpoint"
@@ -41,8 +56,6 @@ def _read_run(out_dir: str | Path):
 
 def load_params(out_dir: str | Path):
     """(config, trainer, params with seeds on the leading axis) of a finished run."""
-    from flax import serialization
-
     from lfjax.run import FORMAT_VERSION
     from lfjax.train import make_trainer
 
@@ -54,16 +67,7 @@ def load_params(out_dir: str | Path):
     trainer = make_trainer(cfg)
     shapes = jax.eval_shape(jax.vmap(trainer.agent.init), jax.random.split(jax.random.key(0), cfg.num_seeds))
     template = jax.tree.map(lambda s: np.zeros(s.shape, s.dtype), shapes)
-    data = (out / "checkpoint" / "params.msgpack").read_bytes()
-    try:
-        params = serialization.from_bytes(template, data)
-    except Exception as e:  # msgpack raises several types on truncated data
-        raise CheckpointError(
-            f"checkpoint {out / 'checkpoint' / 'params.msgpack'} is unreadable ({type(e).__name__})"
-        ) from None
-    for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(template), strict=True):
-        if np.shape(a) != np.shape(b):
-            raise CheckpointError(f"checkpoint shapes {np.shape(a)} do not fit this config's {np.shape(b)}")
+    params = restore_msgpack(out / "checkpoint" / "params.msgpack", template)
     return cfg, trainer, jax.tree.map(jnp.asarray, params)
 
 

@@ -143,27 +143,20 @@ def save_state(out: Path, state, chunk: int) -> None:
 def load_state(out: Path, template):
     """(state, chunks done) from ``out/checkpoint/state.msgpack``; ``template`` is a fresh state."""
     import jax
-    from flax import serialization
 
-    from lfjax.policy import CheckpointError
+    from lfjax.policy import CheckpointError, restore_msgpack
 
     path = out / "checkpoint" / "state.msgpack"
     if not path.is_file():
         raise CheckpointError(f"resume={str(out)!r}: no checkpoint/state.msgpack (run with checkpoint_every=N)")
     host = template._replace(key=jax.random.key_data(template.key))
     target = {"format_version": FORMAT_VERSION, "chunk": 0, "state": host}
-    try:
-        payload = serialization.from_bytes(target, path.read_bytes())
-    except Exception as e:  # truncated or foreign files raise many types
-        raise CheckpointError(f"checkpoint {path} is unreadable ({type(e).__name__}); it may be truncated") from None
+    payload = restore_msgpack(path, target)
     if int(payload["format_version"]) != FORMAT_VERSION:
         raise CheckpointError(
             f"checkpoint format_version={payload['format_version']}; this lfjax reads {FORMAT_VERSION}"
         )
     got = payload["state"]
-    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(host), strict=True):
-        if np.shape(a) != np.shape(b):
-            raise CheckpointError(f"checkpoint {path} does not fit this config (array {np.shape(a)} vs {np.shape(b)})")
     state = jax.tree.map(lambda x: jax.numpy.asarray(x), got)
     return state._replace(key=jax.random.wrap_key_data(state.key)), int(payload["chunk"])
 
