@@ -303,8 +303,9 @@ def run(cfg: Config, out: Path, resume: bool = False) -> dict:
         num_params_lf_matched=matched,
         forward_macs=acc.forward_macs,
         update_macs=acc.update_macs,
-        # env steps of all seeds per second of training (compile included)
-        steps_per_second=shape.total_steps * cfg.num_seeds / train_seconds,
+        # env steps of all seeds per second of training in this sitting (compile included)
+        steps_per_second=(shape.num_chunks - start) * shape.chunk_steps * cfg.num_seeds / train_seconds,
+        resumed_from_step=start * shape.chunk_steps,
         wall_seconds=time.time() - t_start,
         train_seconds=train_seconds,
         eval_seconds=eval_seconds,

@@ -79,7 +79,7 @@ def test_sigkill_then_resume_is_exact(reference, tmp_path):
 def test_sigint_writes_a_checkpoint_and_resumes(reference, tmp_path):
     out = tmp_path / "run"
     proc = start(out)  # no periodic checkpoints: only Ctrl-C writes one
-    wait_for(lambda: (out / "metrics.csv").exists() and len(rows(out)) > 3, proc)  # early: most of the run is still ahead
+    wait_for(lambda: (out / "metrics.csv").exists() and len(rows(out)) > 3, proc)  # early: most of the run is ahead
     os.kill(proc.pid, signal.SIGINT)
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 130, err

@@ -1,0 +1,150 @@
+"""The experiments: which runs make up ``minatar``, ``ablations`` and ``classic``.
+
+A run is (budget, game, variant). Runs live in one store per budget,
+``experiments/results/runs/<budget>/<game>-<variant>/``, shared between
+experiments: the ablations' full ``lf`` on Seaquest *is* the ``minatar``
+experiment's ``lf`` on Seaquest, trained once. Each run directory is an
+ordinary ``python -m lfjax.train`` output (config.json, metrics.csv,
+summary.json), with every seed of the run vmapped in one jit.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+MINATAR_GAMES = ("breakout", "asterix", "freeway", "space_invaders", "seaquest")
+CLASSIC_GAMES = ("cartpole", "acrobot", "mountain_car")
+
+# variant -> config overrides (on top of the budget's preset). The single-cell
+# ablation keeps the bottom cell's width of the agent's preset (filled in by
+# :func:`variant_overrides`, which knows the preset).
+VARIANTS: dict[str, dict] = {
+    "lf": dict(agent="lf"),
+    "ad": dict(agent="ad"),
+    "dqn": dict(agent="dqn"),
+    "dqn_minatar": dict(agent="dqn_minatar"),
+    "lf-nofwd": dict(agent="lf", forward_connections=False),
+    "ad-nofwd": dict(agent="ad", forward_connections=False),
+    "lf-single": dict(agent="lf", single_cell=True),
+    "ad-single": dict(agent="ad", single_cell=True),
+}
+
+
+@dataclass(frozen=True)
+class Budget:
+    """How long each run is. ``steps`` may differ by experiment (classic is cheaper to learn)."""
+
+    name: str
+    preset: str
+    num_seeds: int
+    minatar_steps: int
+    classic_steps: int
+    extra: tuple[tuple[str, object], ...] = ()  # further overrides (the tiny budget's small sizes)
+    checkpoints: int = 5  # full-state checkpoints per run (resume after a crash loses < 1/5)
+
+
+BUDGETS = {
+    # What fits the 2-core machine: 3 seeds vmapped in one jit, 1M env steps per
+    # MinAtar run (~1 h per (game, agent) for lf, see RESULTS.md for measured walls).
+    "cpu": Budget("cpu", preset="cpu", num_seeds=3, minatar_steps=1_000_000, classic_steps=200_000),
+    # The paper's protocol, for a GPU: 5M steps (MinAtar), 1M (classic), 10 seeds.
+    "paper": Budget("paper", preset="paper", num_seeds=10, minatar_steps=5_000_000, classic_steps=1_000_000),
+    # A smoke size for tests: every code path, nothing learnt.
+    "tiny": Budget(
+        "tiny",
+        preset="cpu",
+        num_seeds=2,
+        minatar_steps=3_000,
+        classic_steps=3_000,
+        extra=(
+            ("layers", (8, 6, 6)),
+            ("dqn_layers", (16, 16)),
+            ("num_envs", 4),
+            ("batch_size", 16),
+            ("buffer_size", 2_000),
+            ("learning_starts", 500),
+            ("eval_episodes", 2),
+            ("eval_max_steps", 200),
+        ),
+        checkpoints=2,
+    ),
+}
+
+
+@dataclass(frozen=True)
+class Experiment:
+    name: str
+    games: tuple[str, ...]
+    variants: tuple[str, ...]
+    description: str
+    per_cell_games: tuple[str, ...] = ()  # games of the per-cell (each cell alone) figure
+
+
+EXPERIMENTS = {
+    "minatar": Experiment(
+        "minatar",
+        MINATAR_GAMES,
+        ("lf", "ad", "dqn", "dqn_minatar"),
+        "All five MinAtar games x {lf, ad, dqn, dqn_minatar}",
+        per_cell_games=("breakout", "asterix"),
+    ),
+    "ablations": Experiment(
+        "ablations",
+        ("seaquest", "asterix"),
+        ("lf", "lf-nofwd", "lf-single", "ad", "ad-nofwd", "ad-single"),
+        "Forward connections off and a single cell, for lf and ad, on Seaquest and Asterix",
+    ),
+    "classic": Experiment(
+        "classic",
+        CLASSIC_GAMES,
+        ("lf", "ad", "dqn"),
+        "CartPole, Acrobot, MountainCar x {lf, ad, dqn}",
+    ),
+}
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    game: str
+    variant: str
+    budget: str
+
+    @property
+    def name(self) -> str:
+        return f"{self.game}-{self.variant}"
+
+
+def runs_of(experiment: str, budget: str, games=None, variants=None) -> list[RunSpec]:
+    """The runs of an experiment, optionally only some games / variants (checked)."""
+    exp = EXPERIMENTS[experiment]
+    for label, chosen, allowed in (("games", games, exp.games), ("agents", variants, exp.variants)):
+        bad = sorted(set(chosen or ()) - set(allowed))
+        if bad:
+            raise ValueError(f"{label}={','.join(bad)} not in experiment {experiment!r}; accepted: {','.join(allowed)}")
+    return [
+        RunSpec(g, v, budget)
+        for g in exp.games
+        if not games or g in games
+        for v in exp.variants
+        if not variants or v in variants
+    ]
+
+
+def run_overrides(spec: RunSpec) -> dict:
+    """The ``lfjax.config`` overrides of one run."""
+    from lfjax.config import make_config
+
+    b = BUDGETS[spec.budget]
+    over = dict(VARIANTS[spec.variant])
+    single = over.pop("single_cell", False)
+    steps = b.classic_steps if spec.game in CLASSIC_GAMES else b.minatar_steps
+    over.update(env=spec.game, preset=b.preset, total_steps=steps, num_seeds=b.num_seeds, progress=False)
+    over.update(dict(b.extra))
+    if over["agent"] == "dqn_minatar":  # its own net and one env: the tiny sizes do not apply
+        for k in ("layers", "dqn_layers", "num_envs"):
+            over.pop(k, None)
+    if single:
+        base = make_config({k: v for k, v in over.items()})
+        over["layers"] = (base.layers[0],)
+    over["checkpoint_every"] = max(1, steps // b.checkpoints)
+    return over

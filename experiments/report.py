@@ -1,0 +1,272 @@
+"""Figures and RESULTS.md from the run store: ``python -m experiments.report [root=DIR]``.
+
+Reads whatever runs exist (finished or not), so it can be rerun at any time;
+``experiments.run`` calls it after every sweep.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from experiments import paper
+from experiments.aggregate import aggregate, curve_mean_se, learning_curves
+from experiments.definitions import BUDGETS, EXPERIMENTS, MINATAR_GAMES, runs_of
+
+DEFAULT_ROOT = Path(__file__).resolve().parent / "results"
+PROTOCOL = (
+    "MinAtar protocol (sticky actions 0.1, no episode cap; Freeway's 2500-step clock; gym's limits for classic "
+    "control). Final return per seed: the mean of `eval_episodes` (64) evaluation episodes after training, "
+    "epsilon 0.05, acting "
+    "policy of the agent (for lf/ad the mean of the cells' Q-values under the cpu preset); across seeds: mean "
+    "+- standard error, and IQM with a 95% percentile-bootstrap interval (2000 resamples). Learning curves: "
+    "training-episode returns (epsilon-greedy) per log interval, mean +- SE across seeds."
+)
+
+
+@dataclass
+class RunRecord:
+    name: str
+    budget: str
+    game: str
+    variant: str
+    config: dict
+    rows: list = field(default_factory=list)
+    summary: dict | None = None
+    wall_seconds: float = 0.0  # over all sittings
+
+    @property
+    def done(self) -> bool:
+        return self.summary is not None
+
+    @property
+    def steps_done(self) -> int:
+        return max((int(r["env_steps"]) for r in self.rows), default=0)
+
+
+def load_run(path: Path, budget: str, game: str, variant: str) -> RunRecord | None:
+    if not (path / "config.json").is_file():
+        return None
+    rec = RunRecord(path.name, budget, game, variant, json.loads((path / "config.json").read_text()))
+    if (path / "metrics.csv").is_file():
+        with open(path / "metrics.csv", newline="") as f:
+            rec.rows = list(csv.DictReader(f))
+    if (path / "summary.json").is_file():
+        rec.summary = json.loads((path / "summary.json").read_text())
+    if (path / "sittings.json").is_file():
+        rec.wall_seconds = sum(s["seconds"] for s in json.loads((path / "sittings.json").read_text()))
+    elif rec.summary:
+        rec.wall_seconds = rec.summary["wall_seconds"]
+    return rec
+
+
+def load_experiment(root: Path, name: str, budget: str) -> dict[tuple[str, str], RunRecord | None]:
+    from experiments.run import run_dir
+
+    return {(s.game, s.variant): load_run(run_dir(root, s), budget, s.game, s.variant) for s in runs_of(name, budget)}
+
+
+# ---------------------------------------------------------------------------
+# Figures
+# ---------------------------------------------------------------------------
+
+LABELS = {"space_invaders": "SpaceInvaders", "mountain_car": "MountainCar"}
+
+
+def _title(game: str) -> str:
+    return LABELS.get(game, game.capitalize())
+
+
+def plot_curves(runs: dict, games, variants, path: Path, title: str) -> bool:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    games = [g for g in games if any(runs.get((g, v)) and runs[(g, v)].rows for v in variants)]
+    if not games:
+        return False
+    fig, axes = plt.subplots(1, len(games), figsize=(4.2 * len(games), 3.4), squeeze=False)
+    colors = dict(zip(variants, plt.rcParams["axes.prop_cycle"].by_key()["color"], strict=False))
+    for ax, g in zip(axes[0], games, strict=True):
+        for v in variants:
+            rec = runs.get((g, v))
+            if not rec or not rec.rows:
+                continue
+            steps, curves = learning_curves(rec.rows, int(rec.config["num_seeds"]))
+            mean, se = curve_mean_se(curves)
+            label = v + ("" if rec.done else " (running)")
+            ax.plot(steps, mean, color=colors[v], label=label, lw=1.4)
+            ax.fill_between(steps, mean - se, mean + se, color=colors[v], alpha=0.2, lw=0)
+            if rec.done:  # the final greedy evaluation, mean +- SE over seeds
+                a = aggregate(rec.summary["final_return"])
+                ax.errorbar([steps[-1]], [a.mean], yerr=[0 if np.isnan(a.se) else a.se], fmt="o", color=colors[v], ms=4)
+        ref = paper.paper_ad(g)
+        if ref is not None:
+            ax.axhline(ref, color="gray", ls=":", lw=1, label="paper AD")
+        ax.set_title(_title(g))
+        ax.set_xlabel("env steps")
+        ax.grid(alpha=0.3)
+    axes[0][0].set_ylabel("return")
+    axes[0][-1].legend(fontsize=7, loc="best")
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return True
+
+
+def plot_per_cell(runs: dict, games, variant: str, path: Path, title: str) -> bool:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    recs = [(g, runs.get((g, variant))) for g in games]
+    recs = [(g, r) for g, r in recs if r and r.done and len(r.summary["eval_return_per_head"]) > 1]
+    if not recs:
+        return False
+    fig, axes = plt.subplots(1, len(recs), figsize=(4.5 * len(recs), 3.4), squeeze=False)
+    for ax, (g, r) in zip(axes[0], recs, strict=True):
+        heads = [h for h in r.summary["eval_return_per_head"] if h != "act"]
+        aggs = [aggregate(r.summary["eval_return_per_head"][h]) for h in heads]
+        ax.bar(range(len(heads)), [a.mean for a in aggs], yerr=[0 if np.isnan(a.se) else a.se for a in aggs])
+        ax.set_xticks(range(len(heads)), heads, rotation=30, fontsize=8)
+        ax.set_title(f"{_title(g)} ({variant}, {r.summary['num_seeds']} seeds)")
+        ax.grid(alpha=0.3, axis="y")
+    axes[0][0].set_ylabel("final return (eps 0.05)")
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return True
+
+
+# ---------------------------------------------------------------------------
+# RESULTS.md
+# ---------------------------------------------------------------------------
+
+
+def _fmt(x: float, digits: int = 1) -> str:
+    return "-" if x is None or not np.isfinite(x) else f"{x:.{digits}f}"
+
+
+def _cell(rec: RunRecord | None) -> str:
+    if rec is None:
+        return "missing"
+    if not rec.done:
+        return f"running ({rec.steps_done:,}/{rec.config['total_steps']:,} steps)"
+    a = aggregate(rec.summary["final_return"])
+    return f"{_fmt(a.mean)} ± {_fmt(a.se)}"
+
+
+def _minutes(s: float) -> str:
+    return f"{s / 60:.0f} min" if s >= 60 else f"{s:.0f} s"
+
+
+def experiment_section(root: Path, name: str, budget: str, figures: list[str]) -> list[str]:
+    exp = EXPERIMENTS[name]
+    runs = load_experiment(root, name, budget)
+    if not any(runs.values()):
+        return []
+    b = BUDGETS[budget]
+    lines = [f"## {name}, budget `{budget}`", "", exp.description + ".", ""]
+    lines += [f"![{name} {budget}]({f})" for f in figures] + ([""] if figures else [])
+    is_minatar = all(g in MINATAR_GAMES for g in exp.games)
+    head = ["game"] + list(exp.variants) + (["paper AD", "paper DQN", "MinAtar DQN"] if is_minatar else ["paper AD"])
+    lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for g in exp.games:
+        row = [_title(g)] + [_cell(runs[(g, v)]) for v in exp.variants]
+        if is_minatar:
+            row += [f"~{x:g}" for x in paper.MINATAR[g]]
+        else:
+            row += [f"~{paper.CLASSIC[g]:g}"]
+        lines.append("| " + " | ".join(row) + " |")
+    steps = b.minatar_steps if is_minatar else b.classic_steps
+    lines += [
+        "",
+        f"Ours: final return, mean ± SE over seeds, at budget `{budget}` ({steps:,} env steps, {b.num_seeds} seeds,"
+        f" preset `{b.preset}`); the paper's: 5M steps (MinAtar) / 1M (classic), 10 seeds.",
+        "",
+        "| run | seeds | env steps | mean ± SE | IQM [95% CI] | per seed | wall (all sittings) | env steps/s |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    missing = []
+    for (g, v), rec in runs.items():
+        if rec is None or not rec.done:
+            missing.append((g, v, rec))
+            continue
+        s = rec.summary
+        a = aggregate(s["final_return"])
+        lines.append(
+            f"| {g}-{v} | {a.n} | {s['total_steps']:,} | {_fmt(a.mean)} ± {_fmt(a.se)} | "
+            f"{_fmt(a.iqm)} [{_fmt(a.iqm_lo)}, {_fmt(a.iqm_hi)}] | {', '.join(_fmt(x) for x in s['final_return'])} | "
+            f"{_minutes(rec.wall_seconds)} | {s['total_steps'] * a.n / max(rec.wall_seconds, 1e-9):.0f} |"
+        )
+    if missing:
+        lines += [
+            "",
+            f"Still missing at budget `{budget}` (`python -m experiments.run {name} budget={budget}` "
+            "continues; finished runs are skipped, a partial one resumes):",
+            "",
+        ]
+        for g, v, rec in missing:
+            total = rec.config["total_steps"] if rec else 0
+            state = "not started" if rec is None else f"partial, {rec.steps_done:,} of {total:,} steps"
+            lines.append(f"- {g}-{v}: {state}")
+    return lines + [""]
+
+
+def write_report(root: Path = DEFAULT_ROOT, md_path: Path | None = None) -> Path:
+    root = Path(root)
+    if md_path is None:
+        md_path = root.parent / "RESULTS.md" if root.resolve() == DEFAULT_ROOT else root / "RESULTS.md"
+    md_path = Path(md_path)
+    body = [
+        "# Experiment results",
+        "",
+        f"Generated by `python -m experiments.report` from the runs under `{root.name}/runs/`; do not edit by hand.",
+        "",
+        "Protocol: " + PROTOCOL,
+        "",
+    ]
+    for budget in BUDGETS:
+        for name, exp in EXPERIMENTS.items():
+            runs = load_experiment(root, name, budget)
+            if not any(runs.values()):
+                continue
+            figs = []
+            png = root / f"{name}-{budget}.png"
+            if plot_curves(runs, exp.games, exp.variants, png, f"{name} ({budget} budget): training return"):
+                figs.append(os.path.relpath(png, md_path.parent))
+            if exp.per_cell_games:
+                pc = root / f"{name}-{budget}-per-cell.png"
+                if plot_per_cell(runs, exp.per_cell_games, "lf", pc, "LF: each cell alone and means of cells 0..i"):
+                    figs.append(os.path.relpath(pc, md_path.parent))
+            body += experiment_section(root, name, budget, figs)
+    md_path.write_text("\n".join(body))
+    print(f"experiments: wrote {md_path}", flush=True)
+    return md_path
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    root = DEFAULT_ROOT
+    for a in argv:
+        if not a.startswith("root="):
+            print(f"error: unknown argument {a!r}; accepted: root=DIR", file=sys.stderr)
+            return 2
+        root = Path(a.split("=", 1)[1])
+    write_report(root)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

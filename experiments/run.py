@@ -1,0 +1,155 @@
+"""``python -m experiments.run NAME budget=cpu|paper|tiny [games=a,b] [agents=x,y] [root=DIR]``
+
+Runs every (game, variant) of experiment NAME that is not finished yet, one
+``lfjax`` run per pair with all seeds vmapped in one jit, then rewrites the
+figures and RESULTS.md from whatever runs exist. Interrupt it at any time
+(Ctrl-C, or a crash): finished runs are never redone, an interrupted run
+resumes from its last full-state checkpoint (bit-exact, see lfjax.run).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+
+from experiments.definitions import BUDGETS, EXPERIMENTS, RunSpec, run_overrides, runs_of
+
+DEFAULT_ROOT = Path(__file__).resolve().parent / "results"
+# what may differ between the saved config.json of a run and a re-run of it
+_VOLATILE = {"out", "overwrite", "resume", "progress"}
+
+
+class ExperimentError(ValueError):
+    """Bad arguments or a run directory that belongs to another config; one line."""
+
+
+def run_dir(root: Path, spec: RunSpec) -> Path:
+    return Path(root) / "runs" / spec.budget / spec.name
+
+
+def _comparable(d: dict) -> dict:
+    return {k: v for k, v in json.loads(json.dumps(d)).items() if k not in _VOLATILE}
+
+
+def run_status(out: Path) -> str:
+    """``done`` (summary.json), ``partial`` (a state checkpoint to resume), or ``new``."""
+    if (out / "summary.json").is_file():
+        return "done"
+    if (out / "checkpoint" / "state.msgpack").is_file():
+        return "partial"
+    return "new"
+
+
+def _record_sitting(out: Path, started: float, from_step: int, finished: bool) -> None:
+    from lfjax.run import atomic_write_text
+
+    path = out / "sittings.json"
+    sittings = json.loads(path.read_text()) if path.is_file() else []
+    sittings.append(dict(started=started, seconds=time.time() - started, from_step=from_step, finished=finished))
+    atomic_write_text(path, json.dumps(sittings, indent=2))
+
+
+def _checkpoint_step(out: Path, cfg) -> int:
+    from lfjax.config import run_shape
+
+    meta = out / "checkpoint" / "state.msgpack"
+    if not meta.is_file():
+        return 0
+    rows = (out / "metrics.csv").read_text().splitlines()[1:] if (out / "metrics.csv").is_file() else []
+    # the checkpoint is at or before the last metrics row; rows per chunk = seeds
+    return min(len(rows) // cfg.num_seeds, run_shape(cfg).num_chunks) * run_shape(cfg).chunk_steps
+
+
+def run_one(spec: RunSpec, root: Path, progress: bool = True) -> dict:
+    """Train one (game, variant) unless already done; resume if interrupted before."""
+    from lfjax import run as lfrun
+    from lfjax.config import make_config
+
+    out = run_dir(root, spec)
+    cfg = make_config(run_overrides(spec), out=str(out), overwrite=True, progress=progress)
+    status = run_status(out)
+    saved = out / "config.json"
+    if status != "new" and saved.is_file() and _comparable(json.loads(saved.read_text())) != _comparable(cfg.to_dict()):
+        raise ExperimentError(
+            f"{out} holds a run of another config (the experiment definition changed); "
+            "move it away or pass another root=DIR"
+        )
+    if status == "done":
+        print(f"experiments: {spec.name} ({spec.budget}) done, skipped", flush=True)
+        return json.loads((out / "summary.json").read_text())
+    out.mkdir(parents=True, exist_ok=True)
+    resume = status == "partial"
+    if not resume:  # a run that died before its first checkpoint starts over
+        for f in ("metrics.csv", "sittings.json"):
+            (out / f).unlink(missing_ok=True)
+    from_step = _checkpoint_step(out, cfg) if resume else 0
+    print(f"experiments: {spec.name} ({spec.budget}) {'resuming' if resume else 'starting'}", flush=True)
+    started = time.time()
+    try:
+        summary = lfrun.run(cfg, out, resume=resume)
+    except BaseException:
+        _record_sitting(out, started, from_step, finished=False)
+        raise
+    _record_sitting(out, started, from_step, finished=True)
+    # the replay-holding state is only for resuming; a finished run keeps its params
+    (out / "checkpoint" / "state.msgpack").unlink(missing_ok=True)
+    return summary
+
+
+def parse_args(argv: list[str]) -> dict:
+    if not argv or argv[0] not in EXPERIMENTS:
+        raise ExperimentError(f"first argument: an experiment, one of {', '.join(EXPERIMENTS)}")
+    args = dict(name=argv[0], budget="cpu", games=None, agents=None, root=str(DEFAULT_ROOT), progress=True)
+    for a in argv[1:]:
+        if "=" not in a:
+            raise ExperimentError(f"argument {a!r} is not key=value (keys: budget, games, agents, root, progress)")
+        k, v = a.split("=", 1)
+        if k not in args or k == "name":
+            raise ExperimentError(f"unknown key {k!r}; accepted: budget, games, agents, root, progress")
+        args[k] = v
+    if args["budget"] not in BUDGETS:
+        raise ExperimentError(f"budget={args['budget']!r}; accepted: {', '.join(BUDGETS)}")
+    for k in ("games", "agents"):
+        if args[k] is not None:
+            args[k] = tuple(s.strip() for s in args[k].split(",") if s.strip())
+    if isinstance(args["progress"], str):
+        args["progress"] = args["progress"].lower() in ("1", "true", "yes", "on")
+    return args
+
+
+def main(argv: list[str] | None = None) -> int:
+    from experiments import report
+    from lfjax.config import ConfigError
+    from lfjax.run import Diverged
+
+    argv = sys.argv[1:] if argv is None else argv
+    try:
+        args = parse_args(argv)
+        specs = runs_of(args["name"], args["budget"], args["games"], args["agents"])
+    except (ExperimentError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    root = Path(args["root"])
+    rc = 0
+    try:
+        for i, spec in enumerate(specs):
+            print(f"experiments: [{i + 1}/{len(specs)}] {args['name']} {spec.name}", flush=True)
+            try:
+                run_one(spec, root, progress=args["progress"])
+            except Diverged as e:  # one diverged run does not stop the sweep; RESULTS.md lists it
+                print(f"experiments: {spec.name} diverged: {e}", file=sys.stderr, flush=True)
+                rc = 3
+    except KeyboardInterrupt:
+        print("experiments: interrupted; rerun the same command to continue", file=sys.stderr)
+        rc = 130
+    except (ExperimentError, ConfigError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    report.write_report(root)
+    return rc
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,194 @@
+"""Experiments: aggregation against hand values, definitions, and each
+experiment run end to end at the tiny budget (CSVs, figures, table rows,
+resume after an interruption)."""
+
+import csv
+import json
+import math
+
+import numpy as np
+import pytest
+
+from experiments import report
+from experiments import run as exprun
+from experiments.aggregate import aggregate, bootstrap_ci, curve_mean_se, iqm, learning_curves, mean_se
+from experiments.definitions import RunSpec, run_overrides, runs_of
+
+# ---------------------------------------------------------------------------
+# Aggregation, by hand
+# ---------------------------------------------------------------------------
+
+
+def test_mean_and_standard_error_by_hand():
+    m, se = mean_se([1.0, 2.0, 3.0, 4.0])
+    assert m == 2.5
+    # sample sd = sqrt(((1.5^2 + 0.5^2) * 2) / 3) = sqrt(5/3); se = sd / 2
+    assert math.isclose(se, math.sqrt(5 / 3) / 2)
+    assert math.isnan(mean_se([7.0])[1])
+
+
+def test_iqm_by_hand():
+    # n = 8: drop two from each end -> mean(3, 4, 5, 6)
+    assert iqm([100.0, 1, 2, 3, 4, 5, 6, 7]) == 4.5
+    # n = 5: floor(5/4) = 1 from each end -> mean(2, 3, 4)
+    assert iqm([1.0, 2, 3, 4, 50]) == 3.0
+    assert iqm([1.0, 2.0, 9.0]) == 4.0  # n < 4: nothing trimmed
+
+
+def test_bootstrap_ci_by_hand():
+    # Resampling [0, 1] twice: means 0 (p=1/4), 0.5 (1/2), 1 (1/4); the 10th and
+    # 90th percentiles of that distribution are 0 and 1.
+    assert bootstrap_ci([0.0, 1.0], statistic=np.mean, confidence=0.8) == (0.0, 1.0)
+    # the 50% interval of the same distribution: [0.5, 0.5] would need 25th and 75th pct == 0.5
+    lo, hi = bootstrap_ci([0.0, 1.0], statistic=np.mean, confidence=0.4, n_resamples=4000)
+    assert (lo, hi) == (0.5, 0.5)
+    assert bootstrap_ci([3.0, 3.0, 3.0]) == (3.0, 3.0)
+    x = [1.0, 4.0, 2.0, 8.0, 5.0, 7.0]
+    assert bootstrap_ci(x, seed=1) == bootstrap_ci(x, seed=1)
+    a = aggregate(x)
+    assert a.iqm_lo <= a.iqm <= a.iqm_hi and a.n == 6
+
+
+def test_learning_curves_carry_the_last_return_forward():
+    rows = [
+        dict(seed=0, env_steps=10, return_mean="nan"),
+        dict(seed=1, env_steps=10, return_mean="2.0"),
+        dict(seed=0, env_steps=20, return_mean="1.0"),
+        dict(seed=1, env_steps=20, return_mean="nan"),
+    ]
+    steps, c = learning_curves(rows, 2)
+    np.testing.assert_array_equal(steps, [10, 20])
+    np.testing.assert_array_equal(c, [[np.nan, 1.0], [2.0, 2.0]])
+    mean, se = curve_mean_se(c)
+    np.testing.assert_allclose(mean, [2.0, 1.5])
+    np.testing.assert_allclose(se, [0.0, 0.5])  # sd of (1, 2) = sqrt(0.5); / sqrt(2)
+
+
+# ---------------------------------------------------------------------------
+# Definitions
+# ---------------------------------------------------------------------------
+
+
+def test_definitions_cover_the_paper_grid():
+    assert len(runs_of("minatar", "cpu")) == 5 * 4
+    assert {s.game for s in runs_of("ablations", "cpu")} == {"seaquest", "asterix"}
+    assert {s.game for s in runs_of("classic", "cpu")} == {"cartpole", "acrobot", "mountain_car"}
+    cpu = run_overrides(RunSpec("breakout", "lf", "cpu"))
+    assert cpu["total_steps"] >= 1_000_000 and cpu["num_seeds"] >= 3
+    pap = run_overrides(RunSpec("seaquest", "ad", "paper"))
+    assert (pap["total_steps"], pap["num_seeds"], pap["preset"]) == (5_000_000, 10, "paper")
+    assert run_overrides(RunSpec("seaquest", "lf-nofwd", "cpu"))["forward_connections"] is False
+    assert run_overrides(RunSpec("seaquest", "lf-single", "cpu"))["layers"] == (128,)
+    assert run_overrides(RunSpec("seaquest", "lf-single", "paper"))["layers"] == (400,)
+    assert run_overrides(RunSpec("asterix", "ad-single", "cpu"))["layers"] == (64,)
+    with pytest.raises(ValueError, match="agents=nope"):
+        runs_of("classic", "cpu", variants=("nope",))
+
+
+def test_bad_arguments_are_one_line_errors(capsys):
+    assert exprun.main(["nosuch"]) == 2
+    assert exprun.main(["classic", "budget=huge"]) == 2
+    assert exprun.main(["classic", "games=pong"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 3 and all(line.startswith("error: ") for line in err)
+    assert "budget='huge'; accepted: cpu, paper, tiny" in err[1]
+
+
+# ---------------------------------------------------------------------------
+# End to end at the tiny budget
+# ---------------------------------------------------------------------------
+
+SUBSETS = {  # every game/variant of classic; a slice of the two MinAtar experiments (CI time)
+    "classic": [],
+    "minatar": ["games=breakout", "agents=lf,dqn_minatar"],
+    "ablations": ["games=asterix", "agents=lf-nofwd,ad-single"],
+}
+
+
+@pytest.fixture(scope="module")
+def tiny_root(tmp_path_factory):
+    root = tmp_path_factory.mktemp("experiments")
+    for name, extra in SUBSETS.items():
+        assert exprun.main([name, "budget=tiny", f"root={root}", "progress=false", *extra]) == 0
+    return root
+
+
+@pytest.mark.parametrize("name", list(SUBSETS))
+def test_tiny_experiment_writes_csvs_figure_and_table(tiny_root, name):
+    args = dict(a.split("=") for a in SUBSETS[name])
+    specs = runs_of(
+        name,
+        "tiny",
+        args.get("games", "").split(",") if args else None,
+        args.get("agents", "").split(",") if args else None,
+    )
+    md = (tiny_root / "RESULTS.md").read_text()
+    assert f"## {name}, budget `tiny`" in md
+    for s in specs:
+        d = exprun.run_dir(tiny_root, s)
+        with open(d / "metrics.csv", newline="") as f:
+            rows = list(csv.DictReader(f))
+        assert {int(r["seed"]) for r in rows} == {0, 1}
+        summary = json.loads((d / "summary.json").read_text())
+        assert len(summary["final_return"]) == 2
+        assert not (d / "checkpoint" / "state.msgpack").exists()  # finished: no replay kept
+        assert f"| {s.name} | 2 |" in md  # a detailed table row with measured numbers
+    assert (tiny_root / f"{name}-tiny.png").stat().st_size > 1000
+    if name == "minatar":
+        assert (tiny_root / "minatar-tiny-per-cell.png").is_file()
+    assert "Still missing at budget `tiny`" in md  # the slices leave runs out, and the table says so
+
+
+def test_finished_runs_are_skipped(tiny_root, capsys):
+    before = {p: p.stat().st_mtime_ns for p in tiny_root.glob("runs/tiny/*/summary.json")}
+    assert exprun.main(["classic", "budget=tiny", f"root={tiny_root}", "progress=false"]) == 0
+    assert capsys.readouterr().out.count("done, skipped") == 9
+    assert {p: p.stat().st_mtime_ns for p in tiny_root.glob("runs/tiny/*/summary.json")} == before
+
+
+def test_interrupted_sweep_resumes_to_the_same_result(tiny_root, tmp_path, monkeypatch):
+    """Ctrl-C inside a run, then the same command: the run resumes from its
+    checkpoint and ends exactly where the uninterrupted run (tiny_root) did."""
+    from lfjax import run as lfrun
+
+    calls = {"n": 0}
+    real_write = lfrun.MetricsWriter.write
+
+    def write_then_interrupt(self, m, seeds):
+        calls["n"] += 1
+        if calls["n"] == 40:
+            raise KeyboardInterrupt
+        real_write(self, m, seeds)
+
+    argv = ["classic", "budget=tiny", f"root={tmp_path}", "progress=false", "games=cartpole", "agents=lf"]
+    monkeypatch.setattr(lfrun.MetricsWriter, "write", write_then_interrupt)
+    assert exprun.main(argv) == 130
+    d = exprun.run_dir(tmp_path, RunSpec("cartpole", "lf", "tiny"))
+    assert exprun.run_status(d) == "partial"
+    monkeypatch.setattr(lfrun.MetricsWriter, "write", real_write)
+    assert exprun.main(argv) == 0
+    ref = exprun.run_dir(tiny_root, RunSpec("cartpole", "lf", "tiny"))
+    assert (d / "metrics.csv").read_text() == (ref / "metrics.csv").read_text()
+    got, want = (json.loads((p / "summary.json").read_text()) for p in (d, ref))
+    assert got["final_return"] == want["final_return"]
+    sittings = json.loads((d / "sittings.json").read_text())
+    assert [s["finished"] for s in sittings] == [False, True]
+
+
+def test_a_changed_definition_is_refused(tiny_root, tmp_path, capsys):
+    import shutil
+
+    src = exprun.run_dir(tiny_root, RunSpec("cartpole", "dqn", "tiny"))
+    dst = exprun.run_dir(tmp_path, RunSpec("cartpole", "dqn", "tiny"))
+    shutil.copytree(src, dst)
+    cfg = json.loads((dst / "config.json").read_text())
+    cfg["lr"] = 0.5
+    (dst / "config.json").write_text(json.dumps(cfg))
+    assert exprun.main(["classic", "budget=tiny", f"root={tmp_path}", "games=cartpole", "agents=dqn"]) == 2
+    assert "holds a run of another config" in capsys.readouterr().err
+
+
+def test_report_lists_paper_numbers(tiny_root):
+    md = (tiny_root / "RESULTS.md").read_text()
+    assert "| Breakout |" in md and "~28" in md  # paper AD on Breakout, next to ours
+    assert report.write_report(tiny_root) == tiny_root / "RESULTS.md"
