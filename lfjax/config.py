@@ -95,6 +95,10 @@ class Config:
     progress: bool = True
     checkpoint_every: int = 0  # env steps; 0: only the final checkpoint
     resume: str = ""
+    # ---- sweeps and devices (lfjax.hyper, lfjax.sharding) -----------------
+    # ((name, (v1, v2, ...)), ...): the grid of traced settings; CLI: sweep.lr=[1e-4,3e-4]
+    sweep: tuple[tuple[str, tuple[float, ...]], ...] = ()
+    devices: int = 0  # devices the runs are sharded over: 0 = all visible (all hosts' under jax.distributed)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -259,7 +263,7 @@ def _parse_int_tuple(key: str, raw: str) -> tuple[int, ...]:
 
 
 def _parse_value(key: str, raw):
-    if not isinstance(raw, str):
+    if not isinstance(raw, str) or key == "sweep":  # sweep: see _normalise_sweep
         return raw
     typ = _TYPES[key]
     if typ is bool:
@@ -286,15 +290,48 @@ def _unknown_key(key: str) -> ConfigError:
 def parse_overrides(args: list[str]) -> dict:
     """``["env=breakout", "lr=1e-4"]`` -> ``{"env": "breakout", "lr": 1e-4}``."""
     out: dict = {}
+    sweep: list = []
     for arg in args:
         if "=" not in arg:
             raise ConfigError(f"argument {arg!r} is not key=value (e.g. env=breakout total_steps=20000)")
         key, raw = arg.split("=", 1)
         key = key.strip()
+        if key.startswith("sweep."):
+            sweep.append(_parse_sweep_axis(key[len("sweep.") :], raw))
+            continue
         if key not in _FIELDS:
             raise _unknown_key(key)
         out[key] = _parse_value(key, raw)
+    if sweep:
+        out["sweep"] = tuple(sweep)
     return out
+
+
+def _parse_sweep_axis(name: str, raw) -> tuple[str, tuple[float, ...]]:
+    from lfjax.hyper import SWEEPABLE
+
+    if name not in SWEEPABLE:
+        raise ConfigError(f"sweep.{name}: cannot be swept; sweepable (traced) keys: {', '.join(SWEEPABLE)}")
+    if isinstance(raw, str):
+        text = raw.strip().strip("[]()").strip()
+        values = tuple(_parse_float(f"sweep.{name}", v) for v in text.split(",") if v.strip())
+    else:
+        values = tuple(float(v) for v in raw)
+    if not values:
+        raise ConfigError(f"sweep.{name}={raw!r}: give at least one value, e.g. sweep.{name}=[1e-4,3e-4]")
+    return name, values
+
+
+def _normalise_sweep(sweep) -> tuple:
+    """From the CLI tuple or config.json's list of [name, [values]] pairs."""
+    if isinstance(sweep, str):
+        raise ConfigError("sweep: pass sweep.<key>=[v1,v2] on the command line")
+    axes = tuple(_parse_sweep_axis(name, values) for name, values in sweep)
+    names = [n for n, _ in axes]
+    dup = sorted({n for n in names if names.count(n) > 1})
+    if dup:
+        raise ConfigError(f"sweep.{dup[0]} given twice; give each swept key once")
+    return axes
 
 
 def make_config(overrides: dict | None = None, **kwargs) -> Config:
@@ -319,6 +356,7 @@ def make_config(overrides: dict | None = None, **kwargs) -> Config:
         values["learning_starts"] = min(values.get("learning_starts", Config.learning_starts), total // 4)
     values["layers"] = tuple(values.get("layers", Config.layers))
     values["dqn_layers"] = tuple(values.get("dqn_layers", Config.dqn_layers))
+    values["sweep"] = _normalise_sweep(values.get("sweep", ()))
     cfg = Config(**values)
     validate(cfg)
     return cfg
@@ -384,6 +422,13 @@ def validate(cfg: Config) -> None:
         k[1] == 0 or u[1] == 0,
         f"train_every={cfg.train_every} and num_envs={cfg.num_envs}: one must divide the other",
     )
+    _check(cfg.devices >= 0, f"devices={cfg.devices}: must be >= 0 (0 = all visible devices)")
+    for name, vals in cfg.sweep:
+        for v in vals:  # every grid point must be a valid config of its own
+            try:
+                validate(dataclasses.replace(cfg, sweep=(), **{name: v}))
+            except ConfigError as e:
+                raise ConfigError(f"sweep.{name}: {e}") from None
     if cfg.context == "burn_in":
         per_env = cfg.buffer_size // cfg.num_envs
         _check(

@@ -47,9 +47,9 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    keys = jax.random.split(jax.random.key(seed), cfg.num_seeds)
+    keys = jax.random.split(jax.random.key(seed), jax.tree.leaves(params)[0].shape[0])
     ev = jax.jit(jax.vmap(trainer.evaluate))(params, keys)
-    ret = np.asarray(ev.returns).mean(-1)  # [seeds, heads]
+    ret = np.asarray(ev.returns).mean(-1)  # [runs (seeds, or points x seeds), heads]
     result = {name: [float(x) for x in ret[:, p]] for p, name in enumerate(trainer.head_names)}
     for name, vals in result.items():
         print(f"{name:>10}: " + " ".join(f"{v:8.2f}" for v in vals) + f"   mean {np.mean(vals):.2f}")

@@ -55,7 +55,9 @@ def _read_run(out_dir: str | Path):
 
 
 def load_params(out_dir: str | Path):
-    """(config, trainer, params with seeds on the leading axis) of a finished run."""
+    """(config, trainer, params with runs on the leading axis) of a finished run.
+
+    A run is a seed; with a sweep, run ``point * num_seeds + seed``."""
     from lfjax.run import FORMAT_VERSION
     from lfjax.train import make_trainer
 
@@ -64,8 +66,11 @@ def load_params(out_dir: str | Path):
         raise CheckpointError(
             f"checkpoint format_version={meta.get('format_version')}; this lfjax reads {FORMAT_VERSION}"
         )
+    from lfjax.hyper import run_grid
+
     trainer = make_trainer(cfg)
-    shapes = jax.eval_shape(jax.vmap(trainer.agent.init), jax.random.split(jax.random.key(0), cfg.num_seeds))
+    num_runs = run_grid(cfg).num_runs
+    shapes = jax.eval_shape(jax.vmap(trainer.agent.init), jax.random.split(jax.random.key(0), num_runs))
     template = jax.tree.map(lambda s: np.zeros(s.shape, s.dtype), shapes)
     params = restore_msgpack(out / "checkpoint" / "params.msgpack", template)
     return cfg, trainer, jax.tree.map(jnp.asarray, params)
@@ -105,8 +110,15 @@ class Policy:
         return int(np.argmax(np.asarray(self.weights) @ q))
 
 
-def load(out_dir: str | Path, seed: int = 0, head: str = "act") -> Policy:
+def load(out_dir: str | Path, seed: int = 0, head: str = "act", point: int = 0) -> Policy:
+    """The policy of ``seed`` (and, for a sweep, grid ``point``) of a finished run."""
+    from lfjax.hyper import sweep_points
+
     cfg, trainer, params = load_params(out_dir)
     if not 0 <= seed < cfg.num_seeds:
         raise ConfigError(f"seed={seed}: the run has seeds 0..{cfg.num_seeds - 1}")
-    return Policy(trainer, jax.tree.map(lambda x: x[seed], params), head)
+    num_points = len(sweep_points(cfg))
+    if not 0 <= point < num_points:
+        raise ConfigError(f"point={point}: the run has grid points 0..{num_points - 1}")
+    run = point * cfg.num_seeds + seed
+    return Policy(trainer, jax.tree.map(lambda x: x[run], params), head)

@@ -15,6 +15,7 @@ import os
 import sys
 import time
 from pathlib import Path
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -54,10 +55,15 @@ def default_out_dir(cfg: Config) -> Path:
 
 
 def prepare_out_dir(cfg: Config) -> Path:
+    import jax
+
+    if jax.process_count() > 1 and not cfg.out:
+        raise ConfigError("a multi-process run needs out=DIR (the same on every process)")
     out = Path(cfg.out) if cfg.out else default_out_dir(cfg)
     if out.exists() and not out.is_dir():
         raise ConfigError(f"out={str(out)!r} exists and is not a directory")
-    if out.is_dir() and any(out.iterdir()) and not cfg.overwrite:
+    own = process_dir(out)  # under jax.distributed each process checks only its own shard
+    if own.is_dir() and any(own.iterdir()) and not cfg.overwrite:
         raise ConfigError(
             f"out={str(out)!r} already holds files; pass overwrite=true to replace them, or choose another out"
         )
@@ -71,11 +77,16 @@ def prepare_out_dir(cfg: Config) -> Path:
 
 
 class MetricsWriter:
-    """``metrics.csv``: one row per (seed, chunk), appended as chunks finish."""
+    """``metrics.csv``: one row per (run, chunk), appended as chunks finish.
 
-    def __init__(self, path: Path, num_cells: int, keep_rows: int | None = None):
+    A run is a seed, or with a sweep a (grid point, seed): the leading columns
+    are the run's label (``seed``; or ``point``, the swept values, ``seed``).
+    """
+
+    def __init__(self, path: Path, num_cells: int, label_cols: list[str], keep_rows: int | None = None):
         """``keep_rows``: resume, keeping that many data rows (those of the checkpoint)."""
-        self.cols = ["seed", "env_steps", "episodes", "return_mean", "length_mean", "epsilon"]
+        self.label_cols = label_cols
+        self.cols = label_cols + ["env_steps", "episodes", "return_mean", "length_mean", "epsilon"]
         self.cols += [f"loss_cell{i}" for i in range(num_cells)]
         self.cols += [f"q_mean_cell{i}" for i in range(num_cells)]
         if keep_rows is None:
@@ -89,10 +100,11 @@ class MetricsWriter:
             self.f = open(path, "a", newline="")
             self.w = csv.writer(self.f)
 
-    def write(self, m, seeds: range) -> None:
+    def write(self, m, labels: list[dict]) -> None:
+        """``m``: ChunkMetrics of this process's runs (numpy rows); ``labels``: one per row written."""
         m = {k: np.asarray(v) for k, v in m._asdict().items()}
-        for i in seeds:
-            row = [i, int(m["env_steps"][i]), int(m["episodes"][i])]
+        for i, label in enumerate(labels):
+            row = [label[c] for c in self.label_cols] + [int(m["env_steps"][i]), int(m["episodes"][i])]
             row += [float(m[k][i]) for k in ("return_mean", "length_mean", "epsilon")]
             row += [float(x) for x in m["loss"][i]] + [float(x) for x in m["q_mean"][i]]
             self.w.writerow(row)
@@ -102,8 +114,8 @@ class MetricsWriter:
         self.f.close()
 
 
-def save_params(out: Path, params, cfg: Config, trainer) -> None:
-    """``checkpoint/params.msgpack`` (seeds on the leading axis) + ``meta.json``."""
+def save_params(out: Path, params, cfg: Config, trainer, labels: list[dict]) -> None:
+    """``checkpoint/params.msgpack`` (runs on the leading axis) + ``meta.json``."""
     from flax import serialization
 
     ck = out / "checkpoint"
@@ -114,6 +126,7 @@ def save_params(out: Path, params, cfg: Config, trainer) -> None:
         env=cfg.env,
         agent=cfg.agent,
         num_seeds=cfg.num_seeds,
+        runs=labels,
         num_cells=trainer.agent.num_cells,
         head_names=list(trainer.head_names),
         num_params=trainer.agent.num_params,
@@ -125,57 +138,77 @@ class Diverged(RuntimeError):
     """A NaN or inf in a loss or parameter; the message names seeds, cells and step."""
 
 
-def save_state(out: Path, state, chunk: int) -> None:
+def save_state(out: Path, host, chunk: int) -> None:
     """The whole training state after ``chunk`` chunks, in one atomic file.
 
+    ``host``: this process's rows as numpy, key as key data (:func:`to_host`).
     The chunk count is inside the payload, so a crash between two writes can
     never pair a state with the wrong position.
     """
-    import jax
     from flax import serialization
 
-    host = state._replace(key=jax.random.key_data(state.key))
     payload = {"format_version": FORMAT_VERSION, "chunk": chunk, "state": host}
     (out / "checkpoint").mkdir(exist_ok=True)
     _atomic_write_bytes(out / "checkpoint" / "state.msgpack", serialization.to_bytes(payload))
 
 
-def load_state(out: Path, template):
-    """(state, chunks done) from ``out/checkpoint/state.msgpack``; ``template`` is a fresh state."""
-    import jax
-
+def load_state(out: Path, host_template):
+    """(host state, chunks done) from ``out/checkpoint/state.msgpack``; the template is a fresh host state."""
     from lfjax.policy import CheckpointError, restore_msgpack
 
     path = out / "checkpoint" / "state.msgpack"
     if not path.is_file():
         raise CheckpointError(f"resume={str(out)!r}: no checkpoint/state.msgpack (run with checkpoint_every=N)")
-    host = template._replace(key=jax.random.key_data(template.key))
-    target = {"format_version": FORMAT_VERSION, "chunk": 0, "state": host}
+    target = {"format_version": FORMAT_VERSION, "chunk": 0, "state": host_template}
     payload = restore_msgpack(path, target)
     if int(payload["format_version"]) != FORMAT_VERSION:
         raise CheckpointError(
             f"checkpoint format_version={payload['format_version']}; this lfjax reads {FORMAT_VERSION}"
         )
-    got = payload["state"]
-    state = jax.tree.map(lambda x: jax.numpy.asarray(x), got)
-    return state._replace(key=jax.random.wrap_key_data(state.key)), int(payload["chunk"])
+    return payload["state"], int(payload["chunk"])
 
 
-def check_finite(m, state, step: int) -> None:
-    """Raise :class:`Diverged` if a loss or parameter of any seed is NaN or inf."""
+def to_host(layout, state):
+    """This process's rows of a sharded TrainState as numpy (key as key data)."""
     import jax
 
-    loss = np.asarray(m.loss)  # [N, C]
+    from lfjax import sharding
+
+    return sharding.local(layout, state._replace(key=jax.random.key_data(state.key)))
+
+
+def from_host(layout, host):
+    import jax
+
+    from lfjax import sharding
+
+    state = sharding.from_local(layout, host)
+    return state._replace(key=jax.random.wrap_key_data(state.key))
+
+
+def check_finite(m, params, step: int, labels: list[dict]) -> None:
+    """Raise :class:`Diverged` if a loss or parameter of any run is NaN or inf.
+
+    ``m`` and ``params``: numpy rows of this process's runs, one per label.
+    """
+    import jax
+
+    n = len(labels)
+    loss = np.asarray(m.loss)[:n]  # [R, C]
     bad_loss = ~np.isfinite(loss)
-    bad_params = np.zeros(loss.shape[0], bool)
-    for leaf in jax.tree.leaves(state.params):
-        a = np.asarray(leaf).reshape(loss.shape[0], -1)
+    bad_params = np.zeros(n, bool)
+    for leaf in jax.tree.leaves(params):
+        a = np.asarray(leaf)[:n].reshape(n, -1)
         bad_params |= ~np.isfinite(a).all(axis=1)
     if bad_loss.any() or bad_params.any():
-        seeds = sorted(set(np.nonzero(bad_loss.any(1) | bad_params)[0].tolist()))
+        bad = np.nonzero(bad_loss.any(1) | bad_params)[0].tolist()
+        if all(list(labels[i]) == ["seed"] for i in bad):
+            which = f"seed(s) {[labels[i]['seed'] for i in bad]}"
+        else:
+            which = "run(s) " + "; ".join(" ".join(f"{k}={v}" for k, v in labels[i].items()) for i in bad)
         cells = sorted(set(np.nonzero(bad_loss.any(0))[0].tolist()))
         raise Diverged(
-            f"diverged at env step {step}: non-finite loss or parameters in seed(s) {seeds}"
+            f"diverged at env step {step}: non-finite loss or parameters in {which}"
             + (f", cell(s) {cells}" if cells else "")
         )
 
@@ -189,23 +222,105 @@ def _fmt(x: float) -> str:
 # ---------------------------------------------------------------------------
 
 
+class RunFns(NamedTuple):
+    """The trainer's functions over the sharded run axis (see lfjax.sharding)."""
+
+    init: Any  # (key data [R, 2], Hyper [R]) -> TrainState [R]
+    warmup_chunk: Any  # (TrainState [R], chunk index) -> (TrainState, ChunkMetrics [R])
+    train_chunk: Any
+    evaluate: Any  # (params [R], key data [R, 2]) -> EvalResult [R]
+
+
+def sharded_fns(trainer, layout) -> RunFns:
+    """``jit(shard_map(vmap(...)))`` of the trainer's pieces; keys enter as key data."""
+    import jax
+
+    from lfjax import sharding
+    from lfjax.train import split_run_key
+
+    def init(key_data, hyper):
+        k_init, _ = split_run_key(jax.random.wrap_key_data(key_data))
+        return trainer.init(k_init, hyper)
+
+    def evaluate(params, key_data):
+        _, k_eval = split_run_key(jax.random.wrap_key_data(key_data))
+        return trainer.evaluate(params, k_eval)
+
+    return RunFns(
+        init=sharding.shard_runs(layout, init, (True, True)),
+        warmup_chunk=sharding.shard_runs(layout, trainer.warmup_chunk, (True, False)),
+        train_chunk=sharding.shard_runs(layout, trainer.train_chunk, (True, False)),
+        evaluate=sharding.shard_runs(layout, evaluate, (True, True)),
+    )
+
+
+def run_inputs(cfg: Config, grid, layout):
+    """Sharded (key data, hyper) of every run: run r is seed ``grid.seed[r]`` of its point,
+    so every grid point sees the same seeds (common random numbers across the grid)."""
+    import jax
+
+    from lfjax import sharding
+    from lfjax.hyper import Hyper
+    from lfjax.train import seed_keys
+
+    kd = np.asarray(jax.random.key_data(seed_keys(cfg.seed, cfg.num_seeds)))[grid.seed]
+    hyper = Hyper(*(sharding.pad_rows(layout, np.asarray(h)) for h in grid.hyper))
+    return sharding.from_global(layout, sharding.pad_rows(layout, kd)), sharding.from_global(layout, hyper)
+
+
+def process_dir(out: Path) -> Path:
+    """Where this process writes: ``out`` itself, or ``out/process-<i>`` under jax.distributed."""
+    import jax
+
+    return out / f"process-{jax.process_index()}" if jax.process_count() > 1 else out
+
+
+def label_columns(cfg: Config) -> list[str]:
+    return (["point"] + [n for n, _ in cfg.sweep] + ["seed"]) if cfg.sweep else ["seed"]
+
+
+def summarize_grid(points: list[dict], labels: list[dict], final: list[float]) -> list[dict]:
+    """Per grid point: its values and the final return of each of its seeds."""
+    out = []
+    for p, values in enumerate(points):
+        rets = [r for lab, r in zip(labels, final, strict=True) if lab.get("point", 0) == p]
+        out.append(dict(point=p, **values, final_return=rets, final_return_mean=float(np.mean(rets))))
+    return out
+
+
 def run(cfg: Config, out: Path, resume: bool = False) -> dict:
     import jax
 
-    from lfjax.train import make_trainer, seed_batched, seed_keys, split_run_key
+    from lfjax import sharding
+    from lfjax.hyper import run_grid
+    from lfjax.train import make_trainer
 
     t_start = time.time()
     trainer = make_trainer(cfg)
     shape = trainer.shape
-    if not resume:
+    grid = run_grid(cfg)
+    layout = sharding.make_layout(grid.num_runs, cfg.devices)
+    pdir = process_dir(out)
+    pdir.mkdir(parents=True, exist_ok=True)
+    if not resume and jax.process_index() == 0:
         atomic_write_text(out / "config.json", cfg.to_json())
     agent = trainer.agent
+    mine = list(layout.local_runs)
+    labels = [grid.labels[r] for r in mine]
     print(
         f"lfjax: env={cfg.env} ({trainer.env.name}) agent={cfg.agent} preset={cfg.preset} "
         f"seeds={cfg.num_seeds} steps={shape.total_steps} params={agent.num_params} "
         f"cells={agent.num_cells} out={out}",
         flush=True,
     )
+    if cfg.sweep or layout.mesh.size > 1:
+        print(
+            f"lfjax: {grid.num_runs} runs ({len(grid.points)} grid points x {cfg.num_seeds} seeds) on "
+            f"{layout.mesh.size} device(s), {jax.process_count()} process(es); this process runs "
+            f"{mine[0] if mine else '-'}..{mine[-1] if mine else '-'}"
+            + (f"; padded to {layout.padded}" if layout.padded != grid.num_runs else ""),
+            flush=True,
+        )
     from lfjax.accounting import accounting, lf_accounting
 
     acc = accounting(cfg, trainer.env)
@@ -220,17 +335,18 @@ def run(cfg: Config, out: Path, resume: bool = False) -> dict:
             flush=True,
         )
 
-    keys = seed_keys(cfg.seed, cfg.num_seeds)
-    k_init, k_eval = jax.vmap(split_run_key)(keys)
-    fns = seed_batched(trainer)
-    state = fns.init(k_init)
+    fns = sharded_fns(trainer, layout)
+    key_data, hyper = run_inputs(cfg, grid, layout)
+    state = fns.init(key_data, hyper)
     start = 0
     if resume:
-        state, start = load_state(out, state)
+        host, start = load_state(pdir, to_host(layout, state))
+        state = from_host(layout, host)
         print(f"lfjax: resuming {out} after {start * shape.chunk_steps} env steps", flush=True)
-    writer = MetricsWriter(out / "metrics.csv", agent.num_cells, keep_rows=start * cfg.num_seeds if resume else None)
-    seeds = range(cfg.num_seeds)
-    last_return = np.full(cfg.num_seeds, np.nan)
+    keep = start * len(mine) if resume else None
+    writer = MetricsWriter(pdir / "metrics.csv", agent.num_cells, label_columns(cfg), keep_rows=keep)
+    n_mine = len(mine)
+    last_return = np.full(n_mine, np.nan)
     ck_every = max(1, cfg.checkpoint_every // shape.chunk_steps) if cfg.checkpoint_every else 0
 
     from tqdm import tqdm
@@ -250,14 +366,14 @@ def run(cfg: Config, out: Path, resume: bool = False) -> dict:
     try:
         for c in range(start, shape.num_chunks):
             new_state, m = (fns.warmup_chunk if c < shape.warmup_chunks else fns.train_chunk)(state, c)
-            jax.block_until_ready(m)
+            m = sharding.local(layout, m)
             if c >= shape.warmup_chunks:
-                check_finite(m, new_state, (c + 1) * shape.chunk_steps)
-            writer.write(m, seeds)  # before the state moves on: resume trims rows past the checkpoint
+                check_finite(m, sharding.local(layout, new_state.params), (c + 1) * shape.chunk_steps, labels)
+            writer.write(m, labels)  # before the state moves on: resume trims rows past the checkpoint
             state = new_state
             if ck_every and (c + 1) % ck_every == 0 and c + 1 < shape.num_chunks:
-                save_state(out, state, c + 1)
-            r = np.asarray(m.return_mean)
+                save_state(pdir, to_host(layout, state), c + 1)
+            r = np.asarray(m.return_mean)[:n_mine]
             last_return = np.where(np.isfinite(r), r, last_return)
             bar.update(shape.chunk_steps)
             ret = float(np.nanmean(last_return)) if np.isfinite(last_return).any() else np.nan
@@ -266,8 +382,9 @@ def run(cfg: Config, out: Path, resume: bool = False) -> dict:
         bar.close()
         writer.close()
         # the state after the last finished chunk: resume continues from there
-        save_state(out, state, c)
-        save_params(out, state.params, cfg, trainer)
+        host = to_host(layout, state)
+        save_state(pdir, host, c)
+        save_params(pdir, jax.tree.map(lambda x: x[:n_mine], host.params), cfg, trainer, labels)
         print(f"lfjax: interrupted; checkpoint, metrics and parameters are in {out} (resume={out})", file=sys.stderr)
         raise
     except Diverged:
@@ -277,13 +394,14 @@ def run(cfg: Config, out: Path, resume: bool = False) -> dict:
     bar.close()
     writer.close()
     train_seconds = time.time() - t_train
-    save_params(out, state.params, cfg, trainer)
+    host = to_host(layout, state)
+    save_params(pdir, jax.tree.map(lambda x: x[:n_mine], host.params), cfg, trainer, labels)
     if ck_every:
-        save_state(out, state, shape.num_chunks)
+        save_state(pdir, host, shape.num_chunks)
 
     t_eval = time.time()
-    ev = fns.evaluate(state.params, k_eval)
-    returns = np.asarray(ev.returns)  # [N, P, episodes]
+    ev = sharding.local(layout, fns.evaluate(state.params, key_data))
+    returns = np.asarray(ev.returns)[:n_mine]  # [R, P, episodes]
     eval_seconds = time.time() - t_eval
     per_head = {name: [float(x) for x in returns[:, p].mean(-1)] for p, name in enumerate(trainer.head_names)}
     summary = dict(
@@ -293,34 +411,59 @@ def run(cfg: Config, out: Path, resume: bool = False) -> dict:
         total_steps=shape.total_steps,
         num_seeds=cfg.num_seeds,
         seed=cfg.seed,
+        num_runs=grid.num_runs,
+        runs=labels,
         final_return=per_head["act"],
-        final_return_mean=float(np.mean(per_head["act"])),
+        final_return_mean=float(np.mean(per_head["act"])) if n_mine else float("nan"),
         eval_episodes=cfg.eval_episodes,
         eval_epsilon=cfg.eval_epsilon,
-        eval_capped_episodes=int(np.asarray(ev.capped).sum()),
+        eval_capped_episodes=int(np.asarray(ev.capped)[:n_mine].sum()),
         eval_return_per_head=per_head,
         num_params=agent.num_params,
         num_params_lf_matched=matched,
         forward_macs=acc.forward_macs,
         update_macs=acc.update_macs,
-        # env steps of all seeds per second of training in this sitting (compile included)
-        steps_per_second=(shape.num_chunks - start) * shape.chunk_steps * cfg.num_seeds / train_seconds,
+        # env steps of this process's runs per second of training in this sitting (compile included)
+        steps_per_second=(shape.num_chunks - start) * shape.chunk_steps * n_mine / train_seconds,
         resumed_from_step=start * shape.chunk_steps,
         wall_seconds=time.time() - t_start,
         train_seconds=train_seconds,
         eval_seconds=eval_seconds,
-        num_updates=int(np.asarray(state.num_updates)[0]),
+        num_updates=int(np.asarray(host.num_updates)[0]),
         jax_version=jax.__version__,
         device=str(jax.devices()[0]),
+        num_devices=layout.mesh.size,
+        num_processes=jax.process_count(),
     )
-    atomic_write_text(out / "summary.json", json.dumps(summary, indent=2))
+    if cfg.sweep:
+        summary["sweep"] = summarize_grid(grid.points, labels, per_head["act"])
+    atomic_write_text(pdir / "summary.json", json.dumps(summary, indent=2))
     print(
-        f"lfjax: final_return per seed {[round(x, 2) for x in per_head['act']]} "
+        f"lfjax: final_return per {'run' if cfg.sweep else 'seed'} {[round(x, 2) for x in per_head['act']]} "
         f"(mean {summary['final_return_mean']:.2f} over {cfg.eval_episodes} episodes, "
-        f"eps {cfg.eval_epsilon}); {summary['wall_seconds']:.0f}s; outputs in {out}",
+        f"eps {cfg.eval_epsilon}); {summary['wall_seconds']:.0f}s; outputs in {pdir}",
         flush=True,
     )
+    if jax.process_count() > 1:
+        summary = _finish_multiprocess(out)
     return summary
+
+
+def _finish_multiprocess(out: Path) -> dict | None:
+    """Wait for every process; process 0 merges the shards when it can see them all."""
+    import jax
+    from jax._src import distributed
+
+    distributed.global_state.client.wait_at_barrier("lfjax_run_done", 3_600_000)
+    if jax.process_index() != 0:
+        return None
+    from lfjax.merge import merge, missing_shards
+
+    gone = missing_shards(out, jax.process_count())
+    if gone:
+        print(f"lfjax: shards {gone} are on other hosts; copy them here, then: python -m lfjax.merge {out}", flush=True)
+        return None
+    return merge(out)
 
 
 RESUME_KEYS = {"resume", "progress"}  # what may accompany resume=DIR
@@ -347,6 +490,9 @@ def run_cli(argv: list[str]) -> int:
         print(USAGE)
         return 0
     try:
+        from lfjax.sharding import initialize_from_env
+
+        initialize_from_env()  # LFJAX_COORDINATOR etc.: one process of a multi-host run
         overrides = parse_overrides(argv)
         if overrides.get("resume"):
             cfg, out = resume_config(overrides)

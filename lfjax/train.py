@@ -18,6 +18,18 @@ they come and checkpoints, with the same result as ``train`` for the same key.
 from __future__ import annotations
 
 import sys
+
+if __name__ == "__main__":
+    # A multi-process launch must reach jax.distributed.initialize before
+    # anything touches the XLA backend, and importing gymnax (envs) does.
+    from lfjax.config import ConfigError
+    from lfjax.sharding import initialize_from_env
+
+    try:
+        initialize_from_env()
+    except ConfigError as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)
 from typing import Any, NamedTuple
 
 import chex
@@ -28,6 +40,7 @@ import numpy as np
 from lfjax import envs, replay
 from lfjax.agents import Agent, make_agent
 from lfjax.config import Config, RunShape, run_shape
+from lfjax.hyper import Hyper, from_config
 
 
 class TrainState(NamedTuple):
@@ -46,6 +59,7 @@ class TrainState(NamedTuple):
     env_steps: jax.Array  # [] int32, summed over envs
     num_updates: jax.Array  # [] int32
     key: jax.Array
+    hyper: Hyper  # the run's traced settings (one grid point of a sweep)
 
 
 class ChunkMetrics(NamedTuple):
@@ -81,7 +95,7 @@ class Trainer(NamedTuple):
     agent: Agent
     head_names: tuple[str, ...]  # evaluation heads; the first is the acting policy
     heads: np.ndarray  # [P, C] weights over cells' Q-values per head
-    init: Any  # key -> TrainState
+    init: Any  # (key, hyper=None) -> TrainState; hyper None: the config's values
     warmup_chunk: Any  # (TrainState, chunk index) -> (TrainState, ChunkMetrics)
     train_chunk: Any
     evaluate: Any  # (params, key) -> EvalResult
@@ -100,14 +114,14 @@ def epsilon_greedy(key: jax.Array, q: jax.Array, epsilon: jax.Array) -> jax.Arra
     return jnp.where(explore, jax.random.randint(k_action, (), 0, q.shape[0]), jnp.argmax(q))
 
 
-def linear_epsilon(cfg: Config, total_steps: int):
-    decay = cfg.eps_fraction * total_steps
+def linear_epsilon(total_steps: int):
+    """``schedule(env_steps, hyper)``: eps_start to eps_end over eps_fraction of the run."""
 
-    def schedule(env_steps):
-        if decay <= 0:
-            return jnp.float32(cfg.eps_end)
-        frac = jnp.minimum(1.0, env_steps.astype(jnp.float32) / decay)
-        return cfg.eps_start + frac * (cfg.eps_end - cfg.eps_start)
+    def schedule(env_steps, hyper: Hyper):
+        decay = hyper.eps_fraction * total_steps
+        frac = jnp.minimum(1.0, env_steps.astype(jnp.float32) / jnp.maximum(decay, 1e-9))
+        eps = hyper.eps_start + frac * (hyper.eps_end - hyper.eps_start)
+        return jnp.where(decay > 0, eps, hyper.eps_end)
 
     return schedule
 
@@ -155,13 +169,13 @@ def make_trainer(cfg: Config, env: envs.EnvSpec | None = None) -> Trainer:
     agent = make_agent(cfg, env)
     n_env = cfg.num_envs
     buffer = replay.make_buffer(cfg.buffer_size, n_env, cfg.batch_size, agent.seq_len)
-    epsilon = linear_epsilon(cfg, shape.total_steps)
+    epsilon = linear_epsilon(shape.total_steps)
     head_names, heads = policy_heads(agent.num_cells, cfg.act_on, cfg.eval_per_cell)
     act_w = jnp.asarray(heads[0])
     stored = agent.context_shape is not None
     act_batch = jax.vmap(agent.act, in_axes=(None, 0, 0))
 
-    def init(key: jax.Array) -> TrainState:
+    def init(key: jax.Array, hyper: Hyper | None = None) -> TrainState:
         k_param, k_env, k_run = jax.random.split(key, 3)
         params = agent.init(k_param)
         obs, env_state = envs.reset(env, k_env, n_env)
@@ -180,13 +194,14 @@ def make_trainer(cfg: Config, env: envs.EnvSpec | None = None) -> Trainer:
             env_steps=jnp.int32(0),
             num_updates=jnp.int32(0),
             key=k_run,
+            hyper=from_config(cfg) if hyper is None else jax.tree.map(jnp.float32, hyper),
         )
 
     # ---- one vectorised env step -------------------------------------------
     def act_step(ts: TrainState, t):
         # t: unbatched index of this vectorised step in the run (replay slot).
         key, k_act, k_env = jax.random.split(ts.key, 3)
-        eps = epsilon(ts.env_steps)
+        eps = epsilon(ts.env_steps, ts.hyper)
         q, ctx_new = act_batch(ts.params, ts.context, ts.obs)  # [E, C, A]
         q_act = jnp.einsum("eca,c->ea", q, act_w)
         action = jax.vmap(epsilon_greedy, in_axes=(0, 0, None))(jax.random.split(k_act, n_env), q_act, eps)
@@ -224,7 +239,7 @@ def make_trainer(cfg: Config, env: envs.EnvSpec | None = None) -> Trainer:
     def update_step(ts: TrainState, t_written):
         key, k_sample = jax.random.split(ts.key)
         batch = buffer.sample(ts.buffer_state, k_sample, t_written)
-        params, opt_state, m = agent.update(ts.params, ts.target_params, ts.opt_state, batch)
+        params, opt_state, m = agent.update(ts.params, ts.target_params, ts.opt_state, batch, ts.hyper)
         ts = ts._replace(params=params, opt_state=opt_state, num_updates=ts.num_updates + 1, key=key)
         return ts, m
 
@@ -260,7 +275,7 @@ def make_trainer(cfg: Config, env: envs.EnvSpec | None = None) -> Trainer:
                 episodes=n_ep_total,
                 return_mean=jnp.where(n_ep_total > 0, jnp.sum(ret) / safe, nan),
                 length_mean=jnp.where(n_ep_total > 0, jnp.sum(lens) / safe, nan),
-                epsilon=epsilon(ts.env_steps),
+                epsilon=epsilon(ts.env_steps, ts.hyper),
                 loss=jnp.sum(losses, 0) / n_upd_total if with_updates else jnp.full((agent.num_cells,), nan),
                 q_mean=jnp.sum(qs, 0) / n_upd_total if with_updates else jnp.full((agent.num_cells,), nan),
             )
@@ -373,9 +388,10 @@ def make_train(cfg: Config, env: envs.EnvSpec | None = None):
     def scan_chunks(chunk_fn, ts, first, last):
         return jax.lax.scan(chunk_fn, ts, jnp.arange(first, last))
 
-    def train(key: jax.Array) -> TrainOutput:
+    def train(key: jax.Array, hyper: Hyper | None = None) -> TrainOutput:
+        """One run; ``hyper`` (traced) overrides the config's lr, gamma and epsilon schedule."""
         k_init, k_eval = split_run_key(key)
-        ts = t.init(k_init)
+        ts = t.init(k_init, hyper)
         ts, m_warm = scan_chunks(t.warmup_chunk, ts, 0, s.warmup_chunks)
         ts, m_train = scan_chunks(t.train_chunk, ts, s.warmup_chunks, s.num_chunks)
         metrics = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), m_warm, m_train)

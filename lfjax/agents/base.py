@@ -18,8 +18,10 @@ class Agent(NamedTuple):
     """A small record of pure functions (unbatched where natural).
 
     ``act(params, ctx, obs[D]) -> (q [C, A], ctx')`` is one env at one step;
-    ``update(params, target_params, opt_state, batch)`` is one gradient step
-    on a sampled ``Transition`` with leaves ``[B, S, ...]``.
+    ``update(params, target_params, opt_state, batch, hyper=None)`` is one
+    gradient step on a sampled ``Transition`` with leaves ``[B, S, ...]``;
+    ``hyper`` (:class:`lfjax.hyper.Hyper`) carries the traced lr and gamma,
+    ``None`` takes them from the config.
     """
 
     name: str
@@ -36,23 +38,28 @@ class Agent(NamedTuple):
 
 
 def make_optimizer(cfg) -> optax.GradientTransformation:
+    """The optimiser's update *direction*, without the learning rate.
+
+    ``optax.adam(lr)`` is ``scale_by_adam`` then ``scale(-lr)``; the agents
+    apply ``-lr`` themselves (:func:`apply_updates`) so that ``lr`` can be a
+    traced value (a hyperparameter sweep, ``lfjax.hyper``): same arithmetic.
+    """
     chain = []
     if cfg.max_grad_norm > 0:
         chain.append(optax.clip_by_global_norm(cfg.max_grad_norm))
     if cfg.optimizer == "adam":
-        chain.append(optax.adam(cfg.lr, b1=cfg.adam_b1, b2=cfg.adam_b2, eps=cfg.adam_eps))
-    else:
+        chain.append(optax.scale_by_adam(b1=cfg.adam_b1, b2=cfg.adam_b2, eps=cfg.adam_eps))
+    elif cfg.rms_centered:
         # eps outside the sqrt, as in PyTorch's RMSprop (the MinAtar paper's).
-        chain.append(
-            optax.rmsprop(
-                cfg.lr,
-                decay=cfg.rms_decay,
-                eps=cfg.rms_eps,
-                centered=cfg.rms_centered,
-                eps_in_sqrt=False,
-            )
-        )
+        chain.append(optax.scale_by_stddev(decay=cfg.rms_decay, eps=cfg.rms_eps, eps_in_sqrt=False))
+    else:
+        chain.append(optax.scale_by_rms(decay=cfg.rms_decay, eps=cfg.rms_eps, eps_in_sqrt=False))
     return optax.chain(*chain)
+
+
+def apply_updates(params, direction, lr):
+    """``params - lr * direction`` (``lr`` may be traced)."""
+    return jax.tree.map(lambda p, d: p + (-lr) * d, params, direction)
 
 
 def count_params(tree) -> int:

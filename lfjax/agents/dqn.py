@@ -9,7 +9,7 @@ import jax
 import jax.numpy as jnp
 
 from lfjax import losses
-from lfjax.agents.base import Agent, UpdateMetrics, count_params, make_optimizer
+from lfjax.agents.base import Agent, UpdateMetrics, apply_updates, count_params, make_optimizer
 from lfjax.replay import Transition
 
 
@@ -78,12 +78,13 @@ def make_dqn_agent(cfg, obs_dim: int, obs_shape: tuple[int, ...], num_actions: i
     def act(params, ctx, obs):
         return net.apply(params, obs)[None], ctx
 
-    def update(params, target_params, opt_state, batch: Transition):
+    def update(params, target_params, opt_state, batch: Transition, hyper=None):
+        lr, gamma = (cfg.lr, cfg.gamma) if hyper is None else (hyper.lr, hyper.gamma)
         x_tm1 = batch.obs[:, -1].astype(jnp.float32)
         x_t = batch.next_obs[:, -1].astype(jnp.float32)
         a_tm1 = batch.action[:, -1]
         r_t = batch.reward[:, -1]
-        discount_t = losses.discount(cfg.gamma, batch.terminated[:, -1])
+        discount_t = losses.discount(gamma, batch.terminated[:, -1])
         q_t_value = net.apply(target_params, x_t)
         if cfg.double_q:
             y = jax.vmap(losses.double_q_target)(r_t, discount_t, q_t_value, net.apply(params, x_t))
@@ -97,8 +98,8 @@ def make_dqn_agent(cfg, obs_dim: int, obs_shape: tuple[int, ...], num_actions: i
             return jnp.mean(losses.td_loss(td, cfg.loss)), jnp.mean(q_taken)
 
         (loss, q_mean), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)
-        updates, opt_state = opt.update(grads, opt_state, params)
-        params = jax.tree.map(lambda p, d: p + d, params, updates)
+        direction, opt_state = opt.update(grads, opt_state, params)
+        params = apply_updates(params, direction, lr)
         return params, opt_state, UpdateMetrics(loss=loss[None], q_mean=q_mean[None])
 
     n = count_params(jax.eval_shape(init, jax.random.key(0)))

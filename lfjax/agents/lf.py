@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 
 from lfjax import losses
-from lfjax.agents.base import Agent, UpdateMetrics, make_optimizer
+from lfjax.agents.base import Agent, UpdateMetrics, apply_updates, make_optimizer
 from lfjax.cells import CellSpec, cell_apply, init_cell
 from lfjax.network import Context, NetSpec, burn_in, init_network, network_step, out_masks, zero_context
 from lfjax.replay import Transition
@@ -168,11 +168,12 @@ def make_lf_agent(cfg, obs_dim: int, num_actions: int) -> Agent:
         out = network_step(params, spec, ctx, obs)
         return out.q, Context(h=out.h)
 
-    def update(params, target_params, opt_state, batch: Transition):
-        u, a, y = prepare(params, target_params, spec, batch, cfg.gamma, cfg.double_q, mode)
+    def update(params, target_params, opt_state, batch: Transition, hyper=None):
+        lr, gamma = (cfg.lr, cfg.gamma) if hyper is None else (hyper.lr, hyper.gamma)
+        u, a, y = prepare(params, target_params, spec, batch, gamma, cfg.double_q, mode)
         grads, loss, q_mean = local_grads(params, spec, u, a, y, cfg.loss)
-        updates, opt_state = jax.vmap(opt.update)(grads, opt_state, params)
-        params = jax.tree.map(lambda p, d: p + d, params, updates)
+        direction, opt_state = jax.vmap(opt.update)(grads, opt_state, params)
+        params = apply_updates(params, direction, lr)
         return params, opt_state, UpdateMetrics(loss=loss, q_mean=q_mean)
 
     return Agent(

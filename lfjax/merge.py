@@ -1,0 +1,105 @@
+"""``python -m lfjax.merge DIR``: join the per-process shards of a multi-process run.
+
+Under ``jax.distributed`` every process writes its own runs to
+``DIR/process-<i>/`` (metrics.csv, summary.json, checkpoint/params.msgpack);
+this writes ``DIR/metrics.csv``, ``DIR/summary.json`` and
+``DIR/checkpoint/`` as a one-process run of the same runs would have.
+Shards that live on other hosts must be copied into DIR first.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+# summary fields that are per run, concatenated in process (= run) order
+_PER_RUN = ("runs", "final_return")
+
+
+def shard_dirs(out: Path) -> list[Path]:
+    return sorted((p for p in Path(out).glob("process-*") if p.is_dir()), key=lambda p: int(p.name.split("-")[1]))
+
+
+def missing_shards(out: Path, num_processes: int) -> list[int]:
+    have = {int(p.name.split("-")[1]) for p in shard_dirs(out) if (p / "summary.json").is_file()}
+    return [i for i in range(num_processes) if i not in have]
+
+
+def merge(out: Path) -> dict:
+    from flax import serialization
+
+    from lfjax.run import _atomic_write_bytes, atomic_write_text, summarize_grid
+
+    out = Path(out)
+    shards = shard_dirs(out)
+    if not shards:
+        raise SystemExit(f"error: {out} holds no process-<i>/ shards to merge")
+    n = json.loads((shards[0] / "summary.json").read_text()).get("num_processes", len(shards))
+    gone = missing_shards(out, n)
+    if gone:
+        raise SystemExit(f"error: {out}: shards of process(es) {gone} missing (no process-<i>/summary.json)")
+    # metrics: a one-process run writes chunk-major, then run order; shards are in run order
+    header, rows = None, []
+    for d in shards:
+        with open(d / "metrics.csv", newline="") as f:
+            r = list(csv.reader(f))
+        header = header or r[0]
+        rows += [(i, row) for i, row in enumerate(r[1:])]
+    col = header.index("env_steps")
+    rows.sort(key=lambda ir: int(ir[1][col]))  # stable: keeps shard order within a chunk
+    with open(out / "metrics.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(header)
+        w.writerows(row for _, row in rows)
+    parts = [json.loads((d / "summary.json").read_text()) for d in shards]
+    summary = dict(parts[0])
+    for k in _PER_RUN:
+        summary[k] = [x for p in parts for x in p[k]]
+    summary["eval_return_per_head"] = {
+        h: [x for p in parts for x in p["eval_return_per_head"][h]] for h in parts[0]["eval_return_per_head"]
+    }
+    summary["final_return_mean"] = float(np.mean(summary["final_return"]))
+    summary["eval_capped_episodes"] = sum(p["eval_capped_episodes"] for p in parts)
+    summary["steps_per_second"] = sum(p["steps_per_second"] for p in parts)
+    for k in ("wall_seconds", "train_seconds", "eval_seconds"):
+        summary[k] = max(p[k] for p in parts)
+    if "sweep" in summary:
+        cfg = json.loads((out / "config.json").read_text())
+        points = [dict(zip([a for a, _ in cfg["sweep"]], vals, strict=True)) for vals in _product(cfg["sweep"])]
+        summary["sweep"] = summarize_grid(points, summary["runs"], summary["final_return"])
+    atomic_write_text(out / "summary.json", json.dumps(summary, indent=2))
+    # parameters: runs on the leading axis, concatenated
+    trees = [serialization.msgpack_restore((d / "checkpoint" / "params.msgpack").read_bytes()) for d in shards]
+    import jax
+
+    merged = jax.tree.map(lambda *xs: np.concatenate(xs), *trees)
+    (out / "checkpoint").mkdir(exist_ok=True)
+    _atomic_write_bytes(out / "checkpoint" / "params.msgpack", serialization.msgpack_serialize(merged))
+    meta = json.loads((shards[0] / "checkpoint" / "meta.json").read_text())
+    meta["runs"] = summary["runs"]
+    atomic_write_text(out / "checkpoint" / "meta.json", json.dumps(meta, indent=2))
+    print(f"lfjax: merged {len(shards)} shards into {out}", flush=True)
+    return summary
+
+
+def _product(sweep):
+    import itertools
+
+    return itertools.product(*(v for _, v in sweep))
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if len(argv) != 1:
+        print("usage: python -m lfjax.merge DIR", file=sys.stderr)
+        return 2
+    merge(Path(argv[0].removeprefix("out=")))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,141 @@
+"""The run axis (grid points x seeds) sharded over devices and hosts.
+
+Runs are independent, so the program is ``shard_map(vmap(fn))`` over a 1-D
+mesh ``("runs",)``: every device runs its block of runs, no collectives. The
+mesh spans ``jax.devices()``, i.e. every host's devices once
+``jax.distributed.initialize`` has run (:func:`initialize_from_env`); each
+process then reads and writes only the rows its own devices hold
+(:func:`local`, :func:`from_local`). A run count that does not divide the
+device count is padded with copies of the last run, whose outputs are dropped.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import NamedTuple
+
+import jax
+import numpy as np
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
+
+ENV_VARS = ("LFJAX_COORDINATOR", "LFJAX_NUM_PROCESSES", "LFJAX_PROCESS_ID")
+
+
+def initialize_from_env() -> bool:
+    """``jax.distributed.initialize`` from ``LFJAX_COORDINATOR`` (host:port),
+    ``LFJAX_NUM_PROCESSES`` and ``LFJAX_PROCESS_ID``; False if none is set."""
+    given = {k: os.environ.get(k) for k in ENV_VARS}
+    if not any(given.values()):
+        return False
+    missing = [k for k, v in given.items() if not v]
+    if missing:
+        from lfjax.config import ConfigError
+
+        raise ConfigError(f"multi-process launch needs all of {', '.join(ENV_VARS)}; missing {', '.join(missing)}")
+    if not _initialized():
+        jax.distributed.initialize(
+            coordinator_address=given["LFJAX_COORDINATOR"],
+            num_processes=int(given["LFJAX_NUM_PROCESSES"]),
+            process_id=int(given["LFJAX_PROCESS_ID"]),
+        )
+    return True
+
+
+def _initialized() -> bool:
+    from jax._src import distributed
+
+    return distributed.global_state.client is not None
+
+
+class Layout(NamedTuple):
+    """Where each run lives: ``padded`` rows, this process holding ``[lo, hi)``."""
+
+    mesh: Mesh
+    num_runs: int  # real runs
+    padded: int  # a multiple of the device count
+    lo: int
+    hi: int
+
+    @property
+    def sharding(self) -> NamedSharding:
+        return NamedSharding(self.mesh, P("runs"))
+
+    @property
+    def local_runs(self) -> range:
+        """Global indices of this process's real (unpadded) runs."""
+        return range(self.lo, min(self.hi, self.num_runs))
+
+
+def make_layout(num_runs: int, devices: int = 0) -> Layout:
+    """``devices``: 0 = every visible device (all hosts'), N = the first N (one process only)."""
+    from lfjax.config import ConfigError
+
+    devs = jax.devices()
+    if devices:
+        if devices > len(devs):
+            raise ConfigError(f"devices={devices}: only {len(devs)} visible ({devs[0].platform})")
+        if jax.process_count() > 1 and devices != len(devs):
+            raise ConfigError(f"devices={devices}: with {jax.process_count()} processes use devices=0 (all)")
+        devs = devs[:devices]
+    d = len(devs)
+    padded = -(-num_runs // d) * d
+    mesh = Mesh(np.asarray(devs), ("runs",))
+    per = padded // d
+    mine = [i for i, dev in enumerate(devs) if dev.process_index == jax.process_index()]
+    return Layout(mesh, num_runs, padded, mine[0] * per, (mine[-1] + 1) * per)
+
+
+def pad_rows(layout: Layout, x: np.ndarray) -> np.ndarray:
+    """``[num_runs, ...]`` -> ``[padded, ...]``, repeating the last run."""
+    extra = layout.padded - x.shape[0]
+    return np.concatenate([x, np.repeat(x[-1:], extra, axis=0)]) if extra else x
+
+
+def from_global(layout: Layout, tree):
+    """Host arrays of all ``padded`` rows (every process has them) -> sharded arrays."""
+
+    def put(x):
+        x = np.asarray(x)
+        return jax.make_array_from_callback(x.shape, layout.sharding, lambda idx: x[idx])
+
+    return jax.tree.map(put, tree)
+
+
+def from_local(layout: Layout, tree):
+    """This process's rows ``[hi - lo, ...]`` -> sharded arrays of ``padded`` rows."""
+
+    def put(x):
+        x = np.asarray(x)
+        return jax.make_array_from_process_local_data(layout.sharding, x, (layout.padded, *x.shape[1:]))
+
+    return jax.tree.map(put, tree)
+
+
+def local(layout: Layout, tree):
+    """Sharded arrays -> numpy of this process's rows ``[hi - lo, ...]``, in order."""
+
+    def get(x):
+        shards = sorted(x.addressable_shards, key=lambda s: s.index[0].start or 0)
+        seen, parts = set(), []
+        for s in shards:  # a replicated axis would repeat rows: keep each block once
+            start = s.index[0].start or 0
+            if start not in seen:
+                seen.add(start)
+                parts.append(np.asarray(s.data))
+        return np.concatenate(parts)
+
+    return jax.tree.map(get, tree)
+
+
+def shard_runs(layout: Layout, fn, batched_args: tuple[bool, ...]):
+    """``jit(shard_map(vmap(fn)))``: arguments flagged True carry the run axis,
+    the others (e.g. a chunk index) are the same for every run."""
+    in_axes = tuple(0 if b else None for b in batched_args)
+    specs = tuple(P("runs") if b else P() for b in batched_args)
+    # no collectives: runs never talk, so the replication checks have nothing to check
+    return jax.jit(
+        jax.shard_map(
+            jax.vmap(fn, in_axes=in_axes), mesh=layout.mesh, in_specs=specs, out_specs=P("runs"), check_vma=False
+        )
+    )

@@ -1,0 +1,216 @@
+"""Hyperparameter sweeps (traced, one compilation) and the run axis sharded
+over forced host devices and over two processes on loopback."""
+
+import csv
+import json
+import os
+import re
+import socket
+import subprocess
+import sys
+
+import jax
+import numpy as np
+import pytest
+
+from lfjax.config import ConfigError, make_config, parse_overrides
+from lfjax.hyper import from_config, run_grid
+from lfjax.train import make_train, seed_keys
+from tests.helpers import tiny_cfg
+
+# ---------------------------------------------------------------------------
+# Parsing and the grid
+# ---------------------------------------------------------------------------
+
+
+def test_sweep_keys_parse_into_a_grid():
+    over = parse_overrides(["sweep.lr=[1e-4,3e-4]", "sweep.gamma=[0.99,0.995]", "num_seeds=4"])
+    cfg = make_config(over)
+    assert cfg.sweep == (("lr", (1e-4, 3e-4)), ("gamma", (0.99, 0.995)))
+    g = run_grid(cfg)
+    assert g.num_runs == 16 and len(g.points) == 4
+    assert g.labels[5] == dict(point=1, lr=1e-4, gamma=0.995, seed=1)
+    np.testing.assert_array_equal(g.hyper.gamma[:8], np.float32([0.99] * 4 + [0.995] * 4))
+    # config.json round trip (lists) gives the same config
+    assert make_config(json.loads(cfg.to_json())) == cfg
+
+
+@pytest.mark.parametrize(
+    "arg, msg",
+    [
+        ("sweep.layers=[1,2]", "sweep.layers: cannot be swept; sweepable (traced) keys: lr, gamma"),
+        ("sweep.gamma=[0.9,1.5]", "sweep.gamma: gamma=1.5: must be in [0, 1]"),
+        ("sweep.lr=[]", "sweep.lr='[]': give at least one value"),
+        ("sweep.lr=[1e-4,x]", "sweep.lr='x': expected a number"),
+    ],
+)
+def test_bad_sweeps_are_one_line_errors(arg, msg):
+    with pytest.raises(ConfigError, match=re.escape(msg)):
+        make_config(parse_overrides([arg]))
+
+
+# ---------------------------------------------------------------------------
+# Traced values: one compilation, the same numbers as static ones
+# ---------------------------------------------------------------------------
+
+
+def test_traced_grid_equals_separate_static_runs_and_compiles_once():
+    cfg = tiny_cfg(total_steps=1600, sweep=(("lr", (1e-3, 3e-3)), ("gamma", (0.9, 0.99))))
+    g = run_grid(cfg)
+    train = jax.jit(jax.vmap(make_train(cfg)))
+    keys = seed_keys(cfg.seed, cfg.num_seeds)[g.seed]
+    out = train(keys, g.hyper)
+    assert train._cache_size() == 1
+    # a second grid of other values reuses the compiled program
+    other = g.hyper._replace(lr=g.hyper.lr * 0.5)
+    out2 = train(keys, other)
+    assert train._cache_size() == 1
+    assert not np.allclose(out.metrics.loss, out2.metrics.loss, equal_nan=True)
+    # every grid point equals a run of its own with the value set statically
+    for r, point in enumerate(g.points):
+        single = make_config(dict(cfg.to_dict(), sweep=(), **point))
+        ref = jax.jit(make_train(single))(seed_keys(cfg.seed, 1)[0])
+        np.testing.assert_allclose(out.metrics.loss[r], ref.metrics.loss, rtol=2e-5, equal_nan=True)
+        np.testing.assert_allclose(out.eval.returns[r], ref.eval.returns)
+    # the values matter: gamma 0.9 and 0.99 (same lr) train differently
+    assert not np.allclose(out.metrics.q_mean[0], out.metrics.q_mean[1], equal_nan=True)
+
+
+def test_hyper_defaults_are_the_config():
+    cfg = tiny_cfg(lr=2e-3, gamma=0.9)
+    h = from_config(cfg)
+    assert float(h.lr) == np.float32(2e-3) and float(h.gamma) == np.float32(0.9)
+
+
+# ---------------------------------------------------------------------------
+# Devices and processes (subprocesses: the device count is fixed at start-up)
+# ---------------------------------------------------------------------------
+
+TINY = [
+    "env=cartpole",
+    "total_steps=1600",
+    "layers=[6,4]",
+    "num_envs=4",
+    "batch_size=8",
+    "buffer_size=400",
+    "learning_starts=200",
+    "eval_episodes=2",
+    "eval_max_steps=50",
+    "progress=false",
+]
+GRID = ["sweep.lr=[1e-3,3e-3]", "sweep.gamma=[0.9,0.99]", "num_seeds=4"]  # 2x2 grid x 4 seeds = 16 runs
+
+
+def _env(devices=None, **extra):
+    env = dict(os.environ, JAX_PLATFORMS="cpu", **extra)
+    env.pop("XLA_FLAGS", None)
+    if devices:
+        env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
+    return env
+
+
+def _train(args, env, timeout=600):
+    return subprocess.Popen(
+        [sys.executable, "-m", "lfjax.train", *args], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
+
+
+def _check(proc, timeout=600):
+    out, err = proc.communicate(timeout=timeout)
+    assert proc.returncode == 0, err[-3000:]
+    return out
+
+
+def _result(d):
+    s = json.loads((d / "summary.json").read_text())
+    with open(d / "metrics.csv") as f:
+        rows = list(csv.DictReader(f))
+    return rows, s["final_return"], s["eval_return_per_head"], s["runs"]
+
+
+FLOAT_COLS = ("loss", "q_mean")
+
+
+def assert_same_result(a, b):
+    """Runs, returns, episode counts exactly equal; losses and mean Q equal up to float32
+    rounding: a device's block of runs is a smaller batch, which XLA may reduce in
+    another order (last-bit differences, like any change of batch size)."""
+    rows_a, *rest_a = _result(a)
+    rows_b, *rest_b = _result(b)
+    assert rest_a == rest_b
+    assert len(rows_a) == len(rows_b)
+    for ra, rb in zip(rows_a, rows_b, strict=True):
+        assert ra.keys() == rb.keys()
+        for k in ra:
+            if k.startswith(FLOAT_COLS):
+                np.testing.assert_allclose(float(ra[k]), float(rb[k]), rtol=1e-5, atol=1e-7)
+            else:
+                assert ra[k] == rb[k], (k, ra, rb)
+
+
+@pytest.fixture(scope="module")
+def one_device(tmp_path_factory):
+    d = tmp_path_factory.mktemp("one") / "run"
+    _check(_train([*TINY, *GRID, f"out={d}"], _env()))
+    return d
+
+
+def test_grid_on_four_forced_devices_equals_one_device(one_device, tmp_path):
+    d = tmp_path / "four"
+    out = _check(_train([*TINY, *GRID, f"out={d}"], _env(devices=4)))
+    assert "16 runs (4 grid points x 4 seeds) on 4 device(s)" in out
+    assert_same_result(d, one_device)
+    s = json.loads((d / "summary.json").read_text())
+    assert s["num_devices"] == 4 and len(s["sweep"]) == 4
+
+
+def test_runs_that_do_not_divide_the_devices_are_padded_and_dropped(tmp_path):
+    args = [*TINY, "num_seeds=3"]
+    procs = [
+        _train([*args, f"out={tmp_path / 'four'}"], _env(devices=4)),
+        _train([*args, f"out={tmp_path / 'one'}", "devices=1"], _env(devices=4)),
+    ]
+    outs = [_check(p) for p in procs]
+    assert "padded to 4" in outs[0]
+    assert_same_result(tmp_path / "four", tmp_path / "one")
+    assert len(json.loads((tmp_path / "four" / "summary.json").read_text())["final_return"]) == 3
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_two_processes_on_loopback_equal_one_device(one_device, tmp_path):
+    d = tmp_path / "mp"
+    port = _free_port()
+    procs = [
+        _train(
+            [*TINY, *GRID, f"out={d}"],
+            _env(
+                devices=2,
+                LFJAX_COORDINATOR=f"127.0.0.1:{port}",
+                LFJAX_NUM_PROCESSES="2",
+                LFJAX_PROCESS_ID=str(i),
+            ),
+        )
+        for i in range(2)
+    ]
+    outs = [_check(p) for p in procs]
+    assert "merged 2 shards" in outs[0]
+    for i in range(2):  # each process wrote its own shard: its 8 runs
+        assert len(json.loads((d / f"process-{i}" / "summary.json").read_text())["final_return"]) == 8
+    assert_same_result(d, one_device)
+    # the merged parameters are loadable like a one-process run's
+    from lfjax import policy
+
+    pi = policy.load(d, seed=3, point=2)
+    assert pi.act(np.zeros(4, np.float32)) in (0, 1)
+
+
+def test_partial_multiprocess_env_is_an_error(tmp_path):
+    p = _train([*TINY, f"out={tmp_path}"], _env(LFJAX_COORDINATOR="127.0.0.1:1"))
+    _, err = p.communicate(timeout=120)
+    assert p.returncode == 2
+    assert err.strip().splitlines()[-1].startswith("error: multi-process launch needs all of LFJAX_COORDINATOR")
