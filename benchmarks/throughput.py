@@ -292,6 +292,12 @@ def main(argv=None):
             print(r, flush=True)
         res["anchors"] = anchors
 
+    # 7. a 16-point sweep sharded over 1 vs 4 forced host devices (a subprocess: XLA_FLAGS)
+    from benchmarks import sweep_devices
+
+    res["sweep_devices"] = sweep_devices.run_forced(q)
+    print(res["sweep_devices"], flush=True)
+
     out = Path(args.out)
     (out / "results").mkdir(parents=True, exist_ok=True)
     stamp = datetime.date.today().isoformat()
@@ -357,6 +363,22 @@ def render_md(res, json_name):
             f"| {r['seeds']} | {r['vmapped_steps_per_s']:.0f} | {r['sequential_steps_per_s']:.0f} | "
             f"{r['speedup']:.2f}x |"
         )
+    if "sweep_devices" in res:
+        sd = res["sweep_devices"]
+        lines += [
+            "",
+            f"## 16-point sweep (4 lr x 4 gamma), 1 vs {sd['forced_host_devices']} forced host devices "
+            f"({sd['cpu_count']} CPUs)",
+            "",
+            "| devices | env steps/s (all runs) | chunk s (median) | first chunk s (compile incl.) |",
+            "|---|---|---|---|",
+        ]
+        for r in sd["rows"]:
+            lines.append(
+                f"| {r['devices']} | {r['env_steps_per_s']:.0f} | {r['chunk_s_median']:.2f} | "
+                f"{r['first_chunk_s_incl_compile']:.1f} |"
+            )
+        lines += ["", f"Speedup 4 over 1 device: {sd['speedup_4_over_1']:.2f}x"]
     if "anchors" in res:
         lines += [
             "",

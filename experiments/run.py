@@ -33,6 +33,16 @@ def _comparable(d: dict) -> dict:
     return {k: v for k, v in json.loads(json.dumps(d)).items() if k not in _VOLATILE}
 
 
+def _saved_config(path: Path) -> dict:
+    from lfjax.config import ConfigError, make_config
+
+    saved = json.loads(path.read_text())
+    try:
+        return make_config(saved).to_dict()
+    except ConfigError:
+        return saved  # unreadable as a config: certainly not this one
+
+
 def run_status(out: Path) -> str:
     """``done`` (summary.json), ``partial`` (a state checkpoint to resume), or ``new``."""
     if (out / "summary.json").is_file():
@@ -71,7 +81,8 @@ def run_one(spec: RunSpec, root: Path, progress: bool = True) -> dict:
     cfg = make_config(run_overrides(spec), out=str(out), overwrite=True, progress=progress)
     status = run_status(out)
     saved = out / "config.json"
-    if status != "new" and saved.is_file() and _comparable(json.loads(saved.read_text())) != _comparable(cfg.to_dict()):
+    # through make_config, so that keys added to Config since the run started take their defaults
+    if status != "new" and saved.is_file() and _comparable(_saved_config(saved)) != _comparable(cfg.to_dict()):
         raise ExperimentError(
             f"{out} holds a run of another config (the experiment definition changed); "
             "move it away or pass another root=DIR"

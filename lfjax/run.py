@@ -160,12 +160,28 @@ def load_state(out: Path, host_template):
     if not path.is_file():
         raise CheckpointError(f"resume={str(out)!r}: no checkpoint/state.msgpack (run with checkpoint_every=N)")
     target = {"format_version": FORMAT_VERSION, "chunk": 0, "state": host_template}
+    _upgrade_checkpoint(path, host_template)
     payload = restore_msgpack(path, target)
     if int(payload["format_version"]) != FORMAT_VERSION:
         raise CheckpointError(
             f"checkpoint format_version={payload['format_version']}; this lfjax reads {FORMAT_VERSION}"
         )
     return payload["state"], int(payload["chunk"])
+
+
+def _upgrade_checkpoint(path: Path, host_template) -> None:
+    """Checkpoints written before sweeps existed have no ``hyper`` in the state:
+    add the config's values (what those runs used), in place, atomically."""
+    from flax import serialization
+
+    try:
+        raw = serialization.msgpack_restore(path.read_bytes())
+    except Exception:
+        return  # restore_msgpack reports unreadable files
+    state = raw.get("state") if isinstance(raw, dict) else None
+    if isinstance(state, dict) and "hyper" not in state:
+        state["hyper"] = serialization.to_state_dict(host_template.hyper)
+        _atomic_write_bytes(path, serialization.msgpack_serialize(raw))
 
 
 def to_host(layout, state):

@@ -16,8 +16,10 @@ def test_throughput_quick(tmp_path):
     files = list((tmp_path / "results").glob("*.json"))
     assert len(files) == 1
     data = json.loads(files[0].read_text())
-    for key in ("meta", "matmul_peak", "update", "update_ratio_lf_over_dqn", "vmap_vs_loop", "train", "seed_scaling"):
+    keys = ("meta", "matmul_peak", "update", "update_ratio_lf_over_dqn", "vmap_vs_loop", "train", "seed_scaling")
+    for key in (*keys, "sweep_devices"):
         assert key in data, key
     assert data["meta"]["jax"] and data["meta"]["cpu_count"] >= 1
     assert all(r["updates_per_s"] > 0 for r in data["update"])
+    assert [r["devices"] for r in data["sweep_devices"]["rows"]] == [1, 4]
     assert (tmp_path / "RESULTS-quick.md").read_text().startswith("# Throughput results")

@@ -115,3 +115,25 @@ def test_bad_resume_inputs(reference, tmp_path):
     res = run_cli(f"resume={bad}", "progress=false")
     assert res.returncode == 2, res.stderr
     assert "unreadable" in res.stderr and "Traceback" not in res.stderr
+
+
+def test_checkpoint_without_hyper_resumes_exactly(reference, tmp_path):
+    """A checkpoint written before sweeps existed (no ``hyper`` in the state) resumes
+    with the config's values and gives the same run."""
+    import shutil
+
+    from flax import serialization
+
+    out = tmp_path / "old"
+    proc = start(out, "checkpoint_every=4000")
+    wait_for(lambda: (out / "checkpoint" / "state.msgpack").exists() and len(rows(out)) > 12, proc)
+    proc.kill()
+    proc.wait()
+    path = out / "checkpoint" / "state.msgpack"
+    raw = serialization.msgpack_restore(path.read_bytes())
+    del raw["state"]["hyper"]
+    path.write_bytes(serialization.msgpack_serialize(raw))
+    res = run_cli(f"resume={out}")
+    assert res.returncode == 0, res.stderr
+    assert rows(out) == rows(reference)
+    shutil.rmtree(out)

@@ -1,0 +1,118 @@
+"""A 16-point hyperparameter sweep on 1 versus 4 forced host devices.
+
+    python -m benchmarks.sweep_devices [--quick]
+
+The device count of a process is fixed when XLA starts, so this re-runs
+itself with ``XLA_FLAGS=--xla_force_host_platform_device_count=4`` and times
+the same sweep (4 lr x 4 gamma, one seed each: 16 runs) with ``devices=1``
+and ``devices=4`` in that one process: train chunks per second after
+compile, env steps of all runs. Prints one JSON line. On a CPU, forced host
+devices share the same cores, so this measures what sharding the run axis
+costs or gains there, not the scaling of real accelerators.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+
+FORCED = 4
+
+
+def config(quick: bool, devices: int):
+    from lfjax.config import make_config
+
+    return make_config(
+        agent="lf",
+        env="breakout",
+        layers=(16, 16) if quick else (64, 32, 32),
+        num_envs=4 if quick else 8,
+        batch_size=32 if quick else 64,
+        train_every=4,
+        total_steps=4000 if quick else 40_000,
+        learning_starts=1000 if quick else 4000,
+        log_interval=1000 if quick else 4000,
+        buffer_size=10_000,
+        num_seeds=1,
+        progress=False,
+        devices=devices,
+        sweep=(("lr", (1e-4, 3e-4, 1e-3, 3e-3)), ("gamma", (0.9, 0.95, 0.99, 0.995))),
+    )
+
+
+def measure(quick: bool, devices: int, chunks: int) -> dict:
+    import jax
+
+    from lfjax import sharding
+    from lfjax.hyper import run_grid
+    from lfjax.run import run_inputs, sharded_fns
+    from lfjax.train import make_trainer
+
+    cfg = config(quick, devices)
+    t = make_trainer(cfg)
+    grid = run_grid(cfg)
+    layout = sharding.make_layout(grid.num_runs, cfg.devices)
+    fns = sharded_fns(t, layout)
+    kd, hyper = run_inputs(cfg, grid, layout)
+    state = fns.init(kd, hyper)
+    for c in range(t.shape.warmup_chunks):
+        state, _ = fns.warmup_chunk(state, c)
+    c0 = t.shape.warmup_chunks
+    t0 = time.perf_counter()
+    state, m = fns.train_chunk(state, c0)
+    jax.block_until_ready(m)
+    compile_s = time.perf_counter() - t0
+    times = []
+    for i in range(chunks):
+        t0 = time.perf_counter()
+        state, m = fns.train_chunk(state, c0 + 1 + i)
+        jax.block_until_ready(m)
+        times.append(time.perf_counter() - t0)
+    med = sorted(times)[len(times) // 2]
+    return dict(
+        devices=devices,
+        runs=grid.num_runs,
+        env_steps_per_s=t.shape.chunk_steps * grid.num_runs / med,
+        chunk_s_median=med,
+        chunk_s_min=min(times),
+        first_chunk_s_incl_compile=compile_s,
+        layers=list(cfg.layers),
+        batch=cfg.batch_size,
+        num_envs=cfg.num_envs,
+    )
+
+
+def inner(quick: bool) -> dict:
+    chunks = 2 if quick else 4
+    rows = [measure(quick, d, chunks) for d in (1, FORCED)]
+    return dict(
+        rows=rows,
+        speedup_4_over_1=rows[1]["env_steps_per_s"] / rows[0]["env_steps_per_s"],
+        forced_host_devices=FORCED,
+        cpu_count=os.cpu_count(),
+    )
+
+
+def run_forced(quick: bool) -> dict:
+    """Run :func:`inner` in a subprocess with 4 forced host devices; its JSON."""
+    env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={FORCED}", JAX_PLATFORMS="cpu")
+    args = [sys.executable, "-m", "benchmarks.sweep_devices", "--inner"] + (["--quick"] if quick else [])
+    res = subprocess.run(args, env=env, capture_output=True, text=True, timeout=1200)
+    if res.returncode != 0:
+        raise RuntimeError(f"sweep_devices failed: {res.stderr[-2000:]}")
+    return json.loads(res.stdout.strip().splitlines()[-1])
+
+
+def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    quick = "--quick" in argv
+    out = inner(quick) if "--inner" in argv else run_forced(quick)
+    print(json.dumps(out))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
