@@ -91,6 +91,7 @@ def bench_update(cfg, spec, repeats):
         agent=cfg.agent,
         batch=cfg.batch_size,
         context=cfg.context,
+        layer_update=cfg.layer_update if cfg.agent != "dqn" else "-",
         layers=list(cfg.layers),
         num_params=agent.num_params,
         updates_per_s=n / med,
@@ -140,6 +141,7 @@ def bench_train(cfg, repeats=1, chunks=2):
     return dict(
         env=cfg.env,
         agent=cfg.agent,
+        layer_update=cfg.layer_update if cfg.agent in ("lf", "ad") else "-",
         num_seeds=cfg.num_seeds,
         num_envs=cfg.num_envs,
         batch=cfg.batch_size,
@@ -198,16 +200,25 @@ def main(argv=None):
     # 1. update step, LF vs matched DQN
     rows = []
     for batch in (32,) if q else (32, 256):
-        for agent, context in (("lf", "stored"), ("lf", "burn_in"), ("dqn", "stored")):
-            cfg = make_config(agent=agent, layers=lf_layers, batch_size=batch, context=context)
+        for agent, context, lu in (
+            ("lf", "stored", "vmap"),
+            ("lf", "stored", "loop"),
+            ("lf", "burn_in", "vmap"),
+            ("lf", "burn_in", "loop"),
+            ("dqn", "stored", "-"),
+        ):
+            lu_cfg = "vmap" if lu == "-" else lu
+            cfg = make_config(agent=agent, layers=lf_layers, batch_size=batch, context=context, layer_update=lu_cfg)
             rows.append(bench_update(cfg, spec, rep))
             print(rows[-1], flush=True)
     for r in rows:
         r["mfu"] = r["model_gflops"] / res["matmul_peak"]["gflops_median"]
     res["update"] = rows
-    by = {(r["agent"], r["context"], r["batch"]): r["updates_per_s"] for r in rows}
+    by = {(r["agent"], r["context"], r["layer_update"], r["batch"]): r["updates_per_s"] for r in rows}
     res["update_ratio_lf_over_dqn"] = {
-        f"{ctx}_batch{b}": by[("lf", ctx, b)] / by[("dqn", "stored", b)] for (a, ctx, b) in by if a == "lf"
+        f"{ctx}_{lu}_batch{b}": by[("lf", ctx, lu, b)] / by[("dqn", "stored", "-", b)]
+        for (a, ctx, lu, b) in by
+        if a == "lf"
     }
 
     # 2. vmapped vs looped per-layer gradients
@@ -221,8 +232,8 @@ def main(argv=None):
     tiny = dict(total_steps=4000, learning_starts=1000, log_interval=1000, layers=(16, 16)) if q else {}
     res["train"] = []
     for env in ("breakout",) if q else ("breakout", "seaquest"):
-        for agent in ("lf", "dqn"):
-            cfg = make_config(agent=agent, env=env, progress=False, **tiny)
+        for agent, lu in (("lf", "loop"), ("lf", "vmap"), ("dqn", "vmap")):
+            cfg = make_config(agent=agent, env=env, progress=False, layer_update=lu, **tiny)
             if not q:
                 cfg = make_config(dict(cfg.to_dict(), log_interval=8_000))
             res["train"].append(bench_train(cfg, chunks=1))
@@ -321,12 +332,13 @@ def render_md(res, json_name):
         "",
         "## Update step (compiled, 20 updates per call, median of repeats)",
         "",
-        "| agent | context | batch | params | updates/s | model GFLOP/s | MFU |",
-        "|---|---|---|---|---|---|---|",
+        "| agent | context | layer_update | batch | params | updates/s | model GFLOP/s | MFU |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for r in res["update"]:
         lines.append(
-            f"| {r['agent']} | {r['context']} | {r['batch']} | {r['num_params']:,} | {r['updates_per_s']:.1f} | "
+            f"| {r['agent']} | {r['context']} | {r['layer_update']} | {r['batch']} | {r['num_params']:,} | "
+            f"{r['updates_per_s']:.1f} | "
             f"{r['model_gflops']:.1f} | {100 * r['mfu']:.0f}% |"
         )
     lines += [
@@ -348,7 +360,8 @@ def render_md(res, json_name):
         )
     lines += ["", "## Whole training (cpu preset, train phase)", "", "| env | agent | env steps/s |", "|---|---|---|"]
     for r in res["train"]:
-        lines.append(f"| {r['env']} | {r['agent']} | {r['env_steps_per_s']:.0f} |")
+        lu = f" (layer_update={r['layer_update']})" if r["layer_update"] != "-" else ""
+        lines.append(f"| {r['env']} | {r['agent']}{lu} | {r['env_steps_per_s']:.0f} |")
     for r in res["env_alone"]:
         lines.append(f"| {r['env']} | env alone, random actions, {r['num_envs']} envs | {r['env_steps_per_s']:.0f} |")
     lines += [

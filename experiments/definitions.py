@@ -30,6 +30,15 @@ VARIANTS: dict[str, dict] = {
 }
 
 
+# LF on classic control: per-cell gradient clipping at 1.0 (AD's released
+# setting) and the Huber loss. With the cpu preset's plain MSE and no clipping,
+# LF diverged on all three tasks (Q and losses growing to 1e12, then NaN; kept
+# in results/runs/cpu-diverged/, see RESULTS.md): unbounded observations and a
+# cell whose Q is linear in an unnormalised relu layer. AD (layer norm,
+# clipping) and DQN did not.
+CLASSIC_LF = dict(max_grad_norm=1.0, loss="huber")
+
+
 @dataclass(frozen=True)
 class Budget:
     """How long each run is. ``steps`` may differ by experiment (classic is cheaper to learn)."""
@@ -143,6 +152,8 @@ def run_overrides(spec: RunSpec) -> dict:
     if over["agent"] == "dqn_minatar":  # its own net and one env: the tiny sizes do not apply
         for k in ("layers", "dqn_layers", "num_envs"):
             over.pop(k, None)
+    if spec.game in CLASSIC_GAMES and over["agent"] == "lf":
+        over.update(CLASSIC_LF)
     if single:
         base = make_config({k: v for k, v in over.items()})
         over["layers"] = (base.layers[0],)

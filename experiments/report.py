@@ -40,6 +40,7 @@ class RunRecord:
     rows: list = field(default_factory=list)
     summary: dict | None = None
     wall_seconds: float = 0.0  # over all sittings
+    diverged: str | None = None  # the divergence message, if the run diverged
 
     @property
     def done(self) -> bool:
@@ -59,6 +60,8 @@ def load_run(path: Path, budget: str, game: str, variant: str) -> RunRecord | No
             rec.rows = list(csv.DictReader(f))
     if (path / "summary.json").is_file():
         rec.summary = json.loads((path / "summary.json").read_text())
+    if (path / "diverged.json").is_file():
+        rec.diverged = json.loads((path / "diverged.json").read_text())["message"]
     if (path / "sittings.json").is_file():
         rec.wall_seconds = sum(s["seconds"] for s in json.loads((path / "sittings.json").read_text()))
     elif rec.summary:
@@ -101,7 +104,7 @@ def plot_curves(runs: dict, games, variants, path: Path, title: str) -> bool:
                 continue
             steps, curves = learning_curves(rec.rows, int(rec.config["num_seeds"]))
             mean, se = curve_mean_se(curves)
-            label = v + ("" if rec.done else " (running)")
+            label = v + ("" if rec.done else " (diverged)" if rec.diverged else " (running)")
             ax.plot(steps, mean, color=colors[v], label=label, lw=1.4)
             ax.fill_between(steps, mean - se, mean + se, color=colors[v], alpha=0.2, lw=0)
             if rec.done:  # the final greedy evaluation, mean +- SE over seeds
@@ -161,6 +164,8 @@ def _fmt(x: float, digits: int = 1) -> str:
 def _cell(rec: RunRecord | None) -> str:
     if rec is None:
         return "missing"
+    if rec.diverged:
+        return "diverged"
     if not rec.done:
         return f"running ({rec.steps_done:,}/{rec.config['total_steps']:,} steps)"
     a = aggregate(rec.summary["final_return"])
@@ -219,7 +224,12 @@ def experiment_section(root: Path, name: str, budget: str, figures: list[str]) -
         ]
         for g, v, rec in missing:
             total = rec.config["total_steps"] if rec else 0
-            state = "not started" if rec is None else f"partial, {rec.steps_done:,} of {total:,} steps"
+            if rec is None:
+                state = "not started"
+            elif rec.diverged:
+                state = rec.diverged
+            else:
+                state = f"partial, {rec.steps_done:,} of {total:,} steps"
             lines.append(f"- {g}-{v}: {state}")
     return lines + [""]
 

@@ -18,7 +18,8 @@ from experiments.definitions import BUDGETS, EXPERIMENTS, RunSpec, run_overrides
 
 DEFAULT_ROOT = Path(__file__).resolve().parent / "results"
 # what may differ between the saved config.json of a run and a re-run of it
-_VOLATILE = {"out", "overwrite", "resume", "progress"}
+# (layer_update and devices change how fast a run goes, not what it computes)
+_VOLATILE = {"out", "overwrite", "resume", "progress", "layer_update", "devices"}
 
 
 class ExperimentError(ValueError):
@@ -44,9 +45,13 @@ def _saved_config(path: Path) -> dict:
 
 
 def run_status(out: Path) -> str:
-    """``done`` (summary.json), ``partial`` (a state checkpoint to resume), or ``new``."""
+    """``done`` (summary.json), ``diverged`` (diverged.json: rerunning would diverge
+    again, the same seeds being the same numbers), ``partial`` (a state checkpoint
+    to resume), or ``new``."""
     if (out / "summary.json").is_file():
         return "done"
+    if (out / "diverged.json").is_file():
+        return "diverged"
     if (out / "checkpoint" / "state.msgpack").is_file():
         return "partial"
     return "new"
@@ -90,6 +95,10 @@ def run_one(spec: RunSpec, root: Path, progress: bool = True) -> dict:
     if status == "done":
         print(f"experiments: {spec.name} ({spec.budget}) done, skipped", flush=True)
         return json.loads((out / "summary.json").read_text())
+    if status == "diverged":
+        msg = json.loads((out / "diverged.json").read_text())["message"]
+        print(f"experiments: {spec.name} ({spec.budget}) diverged before ({msg}), skipped", flush=True)
+        return {}
     out.mkdir(parents=True, exist_ok=True)
     resume = status == "partial"
     if not resume:  # a run that died before its first checkpoint starts over
@@ -100,6 +109,12 @@ def run_one(spec: RunSpec, root: Path, progress: bool = True) -> dict:
     started = time.time()
     try:
         summary = lfrun.run(cfg, out, resume=resume)
+    except lfrun.Diverged as e:
+        _record_sitting(out, started, from_step, finished=False)
+        lfrun.atomic_write_text(out / "diverged.json", json.dumps(dict(message=str(e)), indent=2))
+        # metrics.csv shows how it went; the replay-holding state has no further use
+        (out / "checkpoint" / "state.msgpack").unlink(missing_ok=True)
+        raise
     except BaseException:
         _record_sitting(out, started, from_step, finished=False)
         raise

@@ -82,6 +82,21 @@ def pad_cell(p: dict, d_in_max: int, w_max: int) -> dict:
     return out
 
 
+def unpad_cell(p: dict, d_in: int, width: int) -> dict:
+    """The inverse of :func:`pad_cell`: one cell's arrays at its own shapes."""
+    out = {"w_in": p["w_in"][:d_in, :width], "b_in": p["b_in"][:width]}
+    if "w_q" in p:
+        out["w_q"] = p["w_q"][:, :width, :width]
+        out["b_q"] = p["b_q"][:, :width]
+    if "w_z1" in p:
+        out["w_z1"] = p["w_z1"][:d_in, :, :width]
+        out["w_z2"] = p["w_z2"][:d_in]
+    if "ln_scale" in p:
+        out["ln_scale"] = p["ln_scale"][:width]
+        out["ln_bias"] = p["ln_bias"][:width]
+    return out
+
+
 # ---------------------------------------------------------------------------
 # apply
 # ---------------------------------------------------------------------------

@@ -29,6 +29,7 @@ CHOICES = {
     "loss": ("mse", "huber"),
     "optimizer": ("adam", "rmsprop"),
     "context": ("stored", "burn_in"),
+    "layer_update": ("vmap", "loop"),
 }
 
 
@@ -62,6 +63,9 @@ class Config:
     attention: str = "lf"  # lf: tanh(W_q h); ad: 8-head weights from u
     num_heads: int = 8
     act_on: str = "top"  # which Q acts: the top cell's or the mean of cells
+    # vmap: all cells' local gradients in one vmap over the (padded) layer axis;
+    # loop: cell by cell at each cell's own widths (same numbers; see benchmarks)
+    layer_update: str = "vmap"
     dqn_layers: tuple[int, ...] = ()  # empty: widths matched to the LF net
     # ---- learning ----------------------------------------------------------
     optimizer: str = "adam"
@@ -159,6 +163,10 @@ _CPU_LF = dict(
     # the mean of the cells of the same network gave 16.4-16.7 (two runs with
     # act_on=top, see README); the cells still learn only from their own losses.
     act_on="mean",
+    # Cell by cell at each cell's own widths: on this CPU the local gradients of
+    # [128, 64, 64] padded into one vmap cost more than the same cells one after
+    # another unpadded (benchmarks/RESULTS.md); the numbers are the same.
+    layer_update="loop",
 )
 
 PRESET_OVERRIDES: dict[tuple[str, str], dict] = {

@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from lfjax.cells import CellSpec, cell_apply, init_cell, pad_cell
+from lfjax.cells import CellSpec, cell_apply, init_cell, pad_cell, unpad_cell
 
 
 class NetSpec(NamedTuple):
@@ -93,9 +93,9 @@ def zero_context(spec: NetSpec) -> Context:
 
 
 def cell_input(spec: NetSpec, l: int, x: jax.Array, below: jax.Array, h_tm1: jax.Array) -> jax.Array:
-    """Cell ``l``'s input ``[D_in_max]``: its blocks concatenated, zero-padded.
+    """Cell ``l``'s input ``[D_in(l)]``: its blocks concatenated (unpadded).
 
-    ``below`` is h_t^{l-1} (``[W_max]``, ignored for l = 0, which reads x).
+    ``below`` is h_t^{l-1} (``[W_max]`` or ``[W_{l-1}]``, ignored for l = 0, which reads x).
     """
     w = spec.widths
     blocks = {
@@ -104,8 +104,7 @@ def cell_input(spec: NetSpec, l: int, x: jax.Array, below: jax.Array, h_tm1: jax
         "above_tm1": jax.lax.stop_gradient(h_tm1[l + 1, : w[l + 1]]) if l + 1 < spec.num_cells else None,
         "own_tm1": jax.lax.stop_gradient(h_tm1[l, : w[l]]),
     }
-    u = jnp.concatenate([blocks[name] for name, _ in spec.input_parts(l)])
-    return jnp.pad(u, (0, spec.d_in_max - u.shape[0]))
+    return jnp.concatenate([blocks[name] for name, _ in spec.input_parts(l)])
 
 
 def network_step(params: dict, spec: NetSpec, ctx: Context, x: jax.Array) -> StepOut:
@@ -118,16 +117,20 @@ def network_step(params: dict, spec: NetSpec, ctx: Context, x: jax.Array) -> Ste
     """
     chex.assert_shape(x, (spec.obs_dim,))
     chex.assert_shape(ctx.h, (spec.num_cells, spec.w_max))
-    masks = jnp.asarray(out_masks(spec))
+    # Each cell runs at its own widths: the stored parameters are padded to the
+    # widest cell (one array per leaf, leading layer axis), but multiplying the
+    # padding would cost up to (W_max / W_l)^2 for nothing. Padding is inert,
+    # so outputs are the same; they are padded back for the stacked carry.
     hs, qs, us = [], [], []
     below = x
-    for l in range(spec.num_cells):
-        p_l = jax.tree.map(lambda a, l=l: a[l], params)
+    for l, w in enumerate(spec.widths):
+        d_in = spec.input_dim(l)
+        p_l = unpad_cell(jax.tree.map(lambda a, l=l: a[l], params), d_in, w)
         u = cell_input(spec, l, x, below, ctx.h)
-        h, q = cell_apply(p_l, u, spec.cell, masks[l])
-        hs.append(h)
+        h, q = cell_apply(p_l, u, spec.cell)
+        hs.append(jnp.pad(h, (0, spec.w_max - w)))
         qs.append(q)
-        us.append(u)
+        us.append(jnp.pad(u, (0, spec.d_in_max - d_in)))
         below = h
     return StepOut(h=jnp.stack(hs), q=jnp.stack(qs), u=jnp.stack(us))
 

@@ -192,3 +192,23 @@ def test_report_lists_paper_numbers(tiny_root):
     md = (tiny_root / "RESULTS.md").read_text()
     assert "| Breakout |" in md and "~28" in md  # paper AD on Breakout, next to ours
     assert report.write_report(tiny_root) == tiny_root / "RESULTS.md"
+
+
+def test_a_diverged_run_is_recorded_and_not_rerun(tmp_path, monkeypatch, capsys):
+    from lfjax import run as lfrun
+
+    def diverge(m, params, step, labels):
+        raise lfrun.Diverged(f"diverged at env step {step}: non-finite loss or parameters in seed(s) [1]")
+
+    argv = ["classic", "budget=tiny", f"root={tmp_path}", "progress=false", "games=acrobot", "agents=dqn"]
+    monkeypatch.setattr(lfrun, "check_finite", diverge)
+    assert exprun.main(argv) == 3
+    d = exprun.run_dir(tmp_path, RunSpec("acrobot", "dqn", "tiny"))
+    assert exprun.run_status(d) == "diverged"
+    assert not (d / "checkpoint" / "state.msgpack").exists()
+    monkeypatch.undo()
+    assert exprun.main(argv) == 0
+    assert "diverged before" in capsys.readouterr().out
+    md = (tmp_path / "RESULTS.md").read_text()
+    assert "| Acrobot | missing | missing | diverged |" in md
+    assert "- acrobot-dqn: diverged at env step" in md

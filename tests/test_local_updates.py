@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 
 from lfjax.agents import lf
-from lfjax.network import init_network
+from lfjax.config import make_config
+from lfjax.network import init_network, out_masks
 from tests.helpers import random_batch, tiny_cfg
 
 CASES = [
@@ -84,3 +85,25 @@ def test_update_changes_only_real_weights():
         assert np.any(np.asarray(new["w_in"][l] != params["w_in"][l]))
     np.testing.assert_array_equal(new["w_in"][2][:, 3:], 0.0)
     np.testing.assert_array_equal(new["w_q"][1][:, 4:, :], 0.0)
+
+
+@pytest.mark.parametrize("attention", ["lf", "ad"])
+def test_unpadded_loop_equals_vmapped_update(attention):
+    """layer_update=loop (each cell at its own widths) gives the vmapped update's numbers."""
+    from lfjax.agents.lf import local_grads, local_grads_unpadded
+
+    spec = lf.net_spec(
+        make_config(layers=(12, 8, 5), attention=attention, layer_norm=attention == "ad", num_heads=2), 7, 3
+    )
+    params = init_network(jax.random.key(3), spec)
+    batch = random_batch(jax.random.key(4), 16, 1, 7, 3, (spec.num_cells, spec.w_max))
+    u, a, y = lf.prepare(params, params, spec, batch, 0.99, False, "stored")
+    g_v, l_v, q_v = jax.jit(lambda p: local_grads(p, spec, u, a, y, "mse"))(params)
+    g_l, l_l, q_l = jax.jit(lambda p: local_grads_unpadded(p, spec, u, a, y, "mse"))(params)
+    np.testing.assert_allclose(l_l, l_v, rtol=1e-5)
+    np.testing.assert_allclose(q_l, q_v, rtol=1e-5, atol=1e-7)
+    for k in g_v:
+        np.testing.assert_allclose(g_l[k], g_v[k], rtol=1e-4, atol=1e-6, err_msg=k)
+    # the padding's gradients are exactly zero in both
+    m = out_masks(spec)
+    assert np.all(np.asarray(g_l["w_in"])[m[:, None, :].repeat(spec.d_in_max, 1) == 0] == 0)

@@ -25,7 +25,7 @@ import jax.numpy as jnp
 
 from lfjax import losses
 from lfjax.agents.base import Agent, UpdateMetrics, apply_updates, make_optimizer
-from lfjax.cells import CellSpec, cell_apply, init_cell
+from lfjax.cells import CellSpec, cell_apply, init_cell, pad_cell, unpad_cell
 from lfjax.network import Context, NetSpec, burn_in, init_network, network_step, out_masks, zero_context
 from lfjax.replay import Transition
 
@@ -122,6 +122,29 @@ def local_grads_looped(params, spec: NetSpec, u, a_tm1, y, loss_kind: str):
     return grads, loss, q_mean
 
 
+def local_grads_unpadded(params, spec: NetSpec, u, a_tm1, y, loss_kind: str):
+    """The same as :func:`local_grads`, one cell at a time at the cell's own
+    widths (no padded rows or columns in the matmuls); gradients padded back.
+
+    Padding is inert (zero inputs, masked outputs, zero gradients), so this
+    gives the same numbers; on a CPU, where a batched matmul over the layer
+    axis is no faster than the same matmuls one after another, skipping the
+    padding is the cheaper way (``layer_update=loop``; benchmarks).
+    """
+    fn = jax.value_and_grad(partial(cell_loss, cell=spec.cell, loss_kind=loss_kind, mask_l=None), has_aux=True)
+    outs = []
+    for l, w in enumerate(spec.widths):
+        d_in = spec.input_dim(l)
+        p_l = unpad_cell(jax.tree.map(lambda x, l=l: x[l], params), d_in, w)
+        (loss, q), g = fn(p_l, u[:, l, :d_in], a_tm1, y[:, l])
+        outs.append((loss, q, pad_cell(g, spec.d_in_max, spec.w_max)))
+    grads = jax.tree.map(lambda *g: jnp.stack(g), *[g for _, _, g in outs])
+    return grads, jnp.stack([o[0] for o in outs]), jnp.stack([o[1] for o in outs])
+
+
+LAYER_UPDATES = {"vmap": local_grads, "loop": local_grads_unpadded}
+
+
 def prepare(params, target_params, spec: NetSpec, batch: Transition, gamma: float, double_q: bool, mode: str):
     """Inputs and targets of every cell for a sampled batch: ``u [B,L,D_in]``, ``a [B]``, ``y [B,L]``."""
     ctx = sampled_context(params, spec, batch, mode)
@@ -163,6 +186,7 @@ def make_lf_agent(cfg, obs_dim: int, num_actions: int) -> Agent:
     spec = net_spec(cfg, obs_dim, num_actions)
     opt = make_optimizer(cfg)
     mode = cfg.context
+    layer_grads = LAYER_UPDATES[cfg.layer_update]
 
     def act(params, ctx: Context, obs):
         out = network_step(params, spec, ctx, obs)
@@ -171,7 +195,7 @@ def make_lf_agent(cfg, obs_dim: int, num_actions: int) -> Agent:
     def update(params, target_params, opt_state, batch: Transition, hyper=None):
         lr, gamma = (cfg.lr, cfg.gamma) if hyper is None else (hyper.lr, hyper.gamma)
         u, a, y = prepare(params, target_params, spec, batch, gamma, cfg.double_q, mode)
-        grads, loss, q_mean = local_grads(params, spec, u, a, y, cfg.loss)
+        grads, loss, q_mean = layer_grads(params, spec, u, a, y, cfg.loss)
         direction, opt_state = jax.vmap(opt.update)(grads, opt_state, params)
         params = apply_updates(params, direction, lr)
         return params, opt_state, UpdateMetrics(loss=loss, q_mean=q_mean)
