@@ -30,13 +30,14 @@ VARIANTS: dict[str, dict] = {
 }
 
 
-# LF on classic control: per-cell gradient clipping at 1.0 (AD's released
-# setting) and the Huber loss. With the cpu preset's plain MSE and no clipping,
-# LF diverged on all three tasks (Q and losses growing to 1e12, then NaN; kept
-# in results/runs/cpu-diverged/, see RESULTS.md): unbounded observations and a
-# cell whose Q is linear in an unnormalised relu layer. AD (layer norm,
-# clipping) and DQN did not.
-CLASSIC_LF = dict(max_grad_norm=1.0, loss="huber")
+# LF on classic control: LayerNorm in every cell (AD's switch), per-cell
+# gradient clipping at 1.0 and the Huber loss. With the cpu preset as is, LF
+# diverged on all three tasks, and with clipping + Huber alone again on
+# CartPole (results/runs/cpu-diverged/): losses jump from ~1 to 1e9 within one
+# log interval, which points at the forward-in-time loop (cell l reads cell
+# l+1's unnormalised relu output from t-1) blowing up over long episodes
+# rather than at the gradients. AD (layer norm) and DQN did not diverge.
+CLASSIC_LF = dict(layer_norm=True, max_grad_norm=1.0, loss="huber")
 
 
 @dataclass(frozen=True)

@@ -151,6 +151,9 @@ def main(argv: list[str] | None = None) -> int:
     from lfjax.run import Diverged
 
     argv = sys.argv[1:] if argv is None else argv
+    from lfjax.run import graceful_stop_signals
+
+    graceful_stop_signals()  # end a sitting with kill -TERM: the running run checkpoints
     try:
         args = parse_args(argv)
         specs = runs_of(args["name"], args["budget"], args["games"], args["agents"])

@@ -501,7 +501,24 @@ def resume_config(overrides: dict) -> tuple[Config, Path]:
     return make_config(saved), out
 
 
+def graceful_stop_signals() -> None:
+    """SIGINT and SIGTERM both raise KeyboardInterrupt (checkpoint, then exit 130),
+    also in a process started in the background, which inherits SIGINT ignored."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return  # signal handlers can only be set from the main thread
+
+    def stop(signum, frame):
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGTERM, stop)
+
+
 def run_cli(argv: list[str]) -> int:
+    graceful_stop_signals()
     if any(a in ("-h", "--help", "help") for a in argv):
         print(USAGE)
         return 0
