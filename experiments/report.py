@@ -79,7 +79,7 @@ def load_experiment(root: Path, name: str, budget: str) -> dict[tuple[str, str],
 # Figures
 # ---------------------------------------------------------------------------
 
-LABELS = {"space_invaders": "SpaceInvaders", "mountain_car": "MountainCar"}
+LABELS = {"space_invaders": "SpaceInvaders", "mountain_car": "MountainCar", "cartpole": "CartPole"}
 
 
 def _title(game: str) -> str:
@@ -117,7 +117,11 @@ def plot_curves(runs: dict, games, variants, path: Path, title: str) -> bool:
         ax.set_xlabel("env steps")
         ax.grid(alpha=0.3)
     axes[0][0].set_ylabel("return")
-    axes[0][-1].legend(fontsize=7, loc="best")
+    legend = {}  # every agent once, whichever panels it appears in
+    for ax in axes[0]:
+        for h, lab in zip(*ax.get_legend_handles_labels(), strict=True):
+            legend.setdefault(lab, h)
+    axes[0][-1].legend(legend.values(), legend.keys(), fontsize=7, loc="best")
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -215,7 +219,19 @@ def experiment_section(root: Path, name: str, budget: str, figures: list[str]) -
             f"{_fmt(a.iqm)} [{_fmt(a.iqm_lo)}, {_fmt(a.iqm_hi)}] | {', '.join(_fmt(x) for x in s['final_return'])} | "
             f"{_minutes(rec.wall_seconds)} | {s['total_steps'] * a.n / max(rec.wall_seconds, 1e-9):.0f} |"
         )
+    if name == "classic":
+        from experiments.definitions import CLASSIC_LF
+
+        lines += [
+            "",
+            f"LF on classic control runs with {CLASSIC_LF} (`definitions.CLASSIC_LF`): with the preset as is it "
+            "diverged on all three tasks; the diverged runs are kept in `results/runs/cpu-diverged/`.",
+        ]
     if missing:
+        rates = {}  # variant -> env steps per second (all seeds, all sittings) of a finished run
+        for (_, v), rec in runs.items():
+            if rec is not None and rec.done and rec.wall_seconds > 0:
+                rates.setdefault(v, rec.summary["total_steps"] * len(rec.summary["final_return"]) / rec.wall_seconds)
         lines += [
             "",
             f"Still missing at budget `{budget}` (`python -m experiments.run {name} budget={budget}` "
@@ -230,7 +246,11 @@ def experiment_section(root: Path, name: str, budget: str, figures: list[str]) -
                 state = rec.diverged
             else:
                 state = f"partial, {rec.steps_done:,} of {total:,} steps"
-            lines.append(f"- {g}-{v}: {state}")
+            left = 1 - (rec.steps_done / steps if rec and not rec.diverged else 0)
+            eta = ""
+            if v in rates:
+                eta = f"; ~{_minutes(steps * b.num_seeds * left / rates[v])} more at this budget's {v} rate"
+            lines.append(f"- {g}-{v}: {state}{eta}")
     return lines + [""]
 
 

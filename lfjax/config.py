@@ -165,7 +165,7 @@ _CPU_LF = dict(
     act_on="mean",
     # Cell by cell at each cell's own widths: on this CPU the local gradients of
     # [128, 64, 64] padded into one vmap cost more than the same cells one after
-    # another unpadded (benchmarks/RESULTS.md); the numbers are the same.
+    # another unpadded (python -m benchmarks.components); the numbers are the same.
     layer_update="loop",
 )
 

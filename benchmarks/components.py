@@ -1,0 +1,69 @@
+"""Where an LF update's time goes, side by side with the matched DQN update.
+
+    python -m benchmarks.components [--layers 256,128,128] [--batch 256]
+
+Times (compiled, median of repeats, ms): one network forward over the batch,
+``prepare`` (the forwards that give every cell's input and target), the
+cells' local gradients vmapped over the padded layer axis, the same cell by
+cell at their own widths, and the whole update both ways, next to DQN's.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import jax
+import jax.numpy as jnp
+
+from benchmarks.throughput import fake_batch, timeit
+from lfjax import envs
+from lfjax.agents import lf, make_agent
+from lfjax.config import make_config
+from lfjax.network import network_step
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--layers", default="256,128,128")
+    ap.add_argument("--batch", type=int, default=256)
+    ap.add_argument("--repeats", type=int, default=10)
+    args = ap.parse_args(argv)
+    layers = tuple(int(w) for w in args.layers.split(","))
+    spec = envs.make_env("breakout")
+    cfg = make_config(layers=layers, batch_size=args.batch)
+    agent = make_agent(cfg, spec)
+    loop_agent = make_agent(make_config(layers=layers, batch_size=args.batch, layer_update="loop"), spec)
+    vmap_agent = make_agent(make_config(layers=layers, batch_size=args.batch, layer_update="vmap"), spec)
+    dqn = make_agent(make_config(layers=layers, batch_size=args.batch, agent="dqn"), spec)
+    ns = lf.net_spec(cfg, spec.obs_dim, spec.num_actions)
+    p = agent.init(jax.random.key(0))
+    o = agent.init_opt(p)
+    b = fake_batch(agent, spec, args.batch, 1)
+    ctx = lf.sampled_context(p, ns, b, "stored")
+    x = b.obs[:, -1].astype(jnp.float32)
+    u, a, y = jax.jit(lambda p: lf.prepare(p, p, ns, b, 0.99, True, "stored"))(p)
+    pd = dqn.init(jax.random.key(0))
+    od = dqn.init_opt(pd)
+    fns = {
+        "lf network forward": (jax.jit(lambda p: jax.vmap(network_step, (None, None, 0, 0))(p, ns, ctx, x).q), (p,)),
+        "lf prepare (3 forwards)": (jax.jit(lambda p: lf.prepare(p, p, ns, b, 0.99, True, "stored")), (p,)),
+        "lf local grads, vmap (padded)": (jax.jit(lambda p: lf.local_grads(p, ns, u, a, y, "mse")), (p,)),
+        "lf local grads, loop (own widths)": (jax.jit(lambda p: lf.local_grads_unpadded(p, ns, u, a, y, "mse")), (p,)),
+        "lf update, layer_update=vmap": (jax.jit(lambda p, o: vmap_agent.update(p, p, o, b)), (p, o)),
+        "lf update, layer_update=loop": (jax.jit(lambda p, o: loop_agent.update(p, p, o, b)), (p, o)),
+        "dqn update (matched)": (jax.jit(lambda p, o: dqn.update(p, p, o, b)), (pd, od)),
+    }
+    res = dict(layers=list(layers), batch=args.batch, lf_params=agent.num_params, dqn_params=dqn.num_params, ms={})
+    for name, (f, fargs) in fns.items():
+        res["ms"][name] = timeit(f, *fargs, repeats=args.repeats, inner=5)[2] * 1e3
+        print(f"{name:36s} {res['ms'][name]:8.2f} ms", flush=True)
+    d = res["ms"]["dqn update (matched)"]
+    for k in ("vmap", "loop"):
+        res[f"lf_over_dqn_speed_{k}"] = d / res["ms"][f"lf update, layer_update={k}"]
+    print(json.dumps(res))
+    return res
+
+
+if __name__ == "__main__":
+    main()
