@@ -57,24 +57,14 @@ def run_status(out: Path) -> str:
     return "new"
 
 
-def _record_sitting(out: Path, started: float, from_step: int, finished: bool) -> None:
+def _record_sitting(out: Path, started: float, from_step: int | None, finished: bool) -> None:
+    """``from_step``: where the sitting resumed (lfjax.run's summary); None if it did not finish."""
     from lfjax.run import atomic_write_text
 
     path = out / "sittings.json"
     sittings = json.loads(path.read_text()) if path.is_file() else []
     sittings.append(dict(started=started, seconds=time.time() - started, from_step=from_step, finished=finished))
     atomic_write_text(path, json.dumps(sittings, indent=2))
-
-
-def _checkpoint_step(out: Path, cfg) -> int:
-    from lfjax.config import run_shape
-
-    meta = out / "checkpoint" / "state.msgpack"
-    if not meta.is_file():
-        return 0
-    rows = (out / "metrics.csv").read_text().splitlines()[1:] if (out / "metrics.csv").is_file() else []
-    # the checkpoint is at or before the last metrics row; rows per chunk = seeds
-    return min(len(rows) // cfg.num_seeds, run_shape(cfg).num_chunks) * run_shape(cfg).chunk_steps
 
 
 def run_one(spec: RunSpec, root: Path, progress: bool = True) -> dict:
@@ -104,21 +94,20 @@ def run_one(spec: RunSpec, root: Path, progress: bool = True) -> dict:
     if not resume:  # a run that died before its first checkpoint starts over
         for f in ("metrics.csv", "sittings.json"):
             (out / f).unlink(missing_ok=True)
-    from_step = _checkpoint_step(out, cfg) if resume else 0
     print(f"experiments: {spec.name} ({spec.budget}) {'resuming' if resume else 'starting'}", flush=True)
     started = time.time()
     try:
         summary = lfrun.run(cfg, out, resume=resume)
     except lfrun.Diverged as e:
-        _record_sitting(out, started, from_step, finished=False)
+        _record_sitting(out, started, None, finished=False)
         lfrun.atomic_write_text(out / "diverged.json", json.dumps(dict(message=str(e)), indent=2))
         # metrics.csv shows how it went; the replay-holding state has no further use
         (out / "checkpoint" / "state.msgpack").unlink(missing_ok=True)
         raise
     except BaseException:
-        _record_sitting(out, started, from_step, finished=False)
+        _record_sitting(out, started, None, finished=False)
         raise
-    _record_sitting(out, started, from_step, finished=True)
+    _record_sitting(out, started, summary["resumed_from_step"], finished=True)
     # the replay-holding state is only for resuming; a finished run keeps its params
     (out / "checkpoint" / "state.msgpack").unlink(missing_ok=True)
     return summary

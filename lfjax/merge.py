@@ -68,8 +68,10 @@ def merge(out: Path) -> dict:
     for k in ("wall_seconds", "train_seconds", "eval_seconds"):
         summary[k] = max(p[k] for p in parts)
     if "sweep" in summary:
-        cfg = json.loads((out / "config.json").read_text())
-        points = [dict(zip([a for a, _ in cfg["sweep"]], vals, strict=True)) for vals in _product(cfg["sweep"])]
+        from lfjax.config import make_config
+        from lfjax.hyper import sweep_points
+
+        points = sweep_points(make_config(json.loads((out / "config.json").read_text())))
         summary["sweep"] = summarize_grid(points, summary["runs"], summary["final_return"])
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=2))
     # parameters: runs on the leading axis, concatenated
@@ -84,12 +86,6 @@ def merge(out: Path) -> dict:
     atomic_write_text(out / "checkpoint" / "meta.json", json.dumps(meta, indent=2))
     print(f"lfjax: merged {len(shards)} shards into {out}", flush=True)
     return summary
-
-
-def _product(sweep):
-    import itertools
-
-    return itertools.product(*(v for _, v in sweep))
 
 
 def main(argv: list[str] | None = None) -> int:
