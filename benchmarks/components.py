@@ -35,10 +35,12 @@ def main(argv=None) -> dict:
     agent = make_agent(cfg, spec)
     loop_agent = make_agent(make_config(layers=layers, batch_size=args.batch, layer_update="loop"), spec)
     vmap_agent = make_agent(make_config(layers=layers, batch_size=args.batch, layer_update="vmap"), spec)
+    fused_agent = make_agent(make_config(layers=layers, batch_size=args.batch, layer_update="fused"), spec)
     dqn = make_agent(make_config(layers=layers, batch_size=args.batch, agent="dqn"), spec)
     ns = lf.net_spec(cfg, spec.obs_dim, spec.num_actions)
     p = agent.init(jax.random.key(0))
     o = agent.init_opt(p)
+    fo = fused_agent.init_opt(p)
     b = fake_batch(agent, spec, args.batch, 1)
     ctx = lf.sampled_context(p, ns, b, "stored")
     x = b.obs[:, -1].astype(jnp.float32)
@@ -52,6 +54,11 @@ def main(argv=None) -> dict:
         "lf local grads, loop (own widths)": (jax.jit(lambda p: lf.local_grads_unpadded(p, ns, u, a, y, "mse")), (p,)),
         "lf update, layer_update=vmap": (jax.jit(lambda p, o: vmap_agent.update(p, p, o, b)), (p, o)),
         "lf update, layer_update=loop": (jax.jit(lambda p, o: loop_agent.update(p, p, o, b)), (p, o)),
+        "lf fused grads (prepare + grads)": (
+            jax.jit(lambda p: lf.fused_grads(p, p, ns, b, 0.99, True, "stored", "mse")),
+            (p,),
+        ),
+        "lf update, layer_update=fused": (jax.jit(lambda p, o: fused_agent.update(p, p, o, b)), (p, fo)),
         "dqn update (matched)": (jax.jit(lambda p, o: dqn.update(p, p, o, b)), (pd, od)),
     }
     res = dict(layers=list(layers), batch=args.batch, lf_params=agent.num_params, dqn_params=dqn.num_params, ms={})
@@ -59,7 +66,7 @@ def main(argv=None) -> dict:
         res["ms"][name] = timeit(f, *fargs, repeats=args.repeats, inner=5)[2] * 1e3
         print(f"{name:36s} {res['ms'][name]:8.2f} ms", flush=True)
     d = res["ms"]["dqn update (matched)"]
-    for k in ("vmap", "loop"):
+    for k in ("vmap", "loop", "fused"):
         res[f"lf_over_dqn_speed_{k}"] = d / res["ms"][f"lf update, layer_update={k}"]
     print(json.dumps(res))
     return res

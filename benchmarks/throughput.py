@@ -203,8 +203,10 @@ def main(argv=None):
         for agent, context, lu in (
             ("lf", "stored", "vmap"),
             ("lf", "stored", "loop"),
+            ("lf", "stored", "fused"),
             ("lf", "burn_in", "vmap"),
             ("lf", "burn_in", "loop"),
+            ("lf", "burn_in", "fused"),
             ("dqn", "stored", "-"),
         ):
             lu_cfg = "vmap" if lu == "-" else lu
@@ -232,7 +234,7 @@ def main(argv=None):
     tiny = dict(total_steps=4000, learning_starts=1000, log_interval=1000, layers=(16, 16)) if q else {}
     res["train"] = []
     for env in ("breakout",) if q else ("breakout", "seaquest"):
-        for agent, lu in (("lf", "loop"), ("lf", "vmap"), ("dqn", "vmap")):
+        for agent, lu in (("lf", "fused"), ("lf", "loop"), ("lf", "vmap"), ("dqn", "vmap")):
             cfg = make_config(agent=agent, env=env, progress=False, layer_update=lu, **tiny)
             if not q:
                 cfg = make_config(dict(cfg.to_dict(), log_interval=8_000))

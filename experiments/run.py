@@ -20,6 +20,7 @@ DEFAULT_ROOT = Path(__file__).resolve().parent / "results"
 # what may differ between the saved config.json of a run and a re-run of it
 # (layer_update and devices change how fast a run goes, not what it computes)
 _VOLATILE = {"out", "overwrite", "resume", "progress", "layer_update", "devices"}
+_LAYOUT = ("layer_update", "devices")
 
 
 class ExperimentError(ValueError):
@@ -91,6 +92,11 @@ def run_one(spec: RunSpec, root: Path, progress: bool = True) -> dict:
         return {}
     out.mkdir(parents=True, exist_ok=True)
     resume = status == "partial"
+    if resume:
+        # a checkpoint's state is laid out by these (layer_update=fused keeps the
+        # optimiser state per cell), so a run resumes with the ones it started with
+        kept = {k: v for k, v in json.loads(saved.read_text()).items() if k in _LAYOUT}
+        cfg = make_config(dict(cfg.to_dict(), **kept))
     if not resume:  # a run that died before its first checkpoint starts over
         for f in ("metrics.csv", "sittings.json"):
             (out / f).unlink(missing_ok=True)

@@ -29,7 +29,7 @@ CHOICES = {
     "loss": ("mse", "huber"),
     "optimizer": ("adam", "rmsprop"),
     "context": ("stored", "burn_in"),
-    "layer_update": ("vmap", "loop"),
+    "layer_update": ("vmap", "loop", "fused"),
 }
 
 
@@ -64,7 +64,9 @@ class Config:
     num_heads: int = 8
     act_on: str = "top"  # which Q acts: the top cell's or the mean of cells
     # vmap: all cells' local gradients in one vmap over the (padded) layer axis;
-    # loop: cell by cell at each cell's own widths (same numbers; see benchmarks)
+    # loop: cell by cell at each cell's own widths; fused: loop, with the
+    # gradient taken from the forward that gives the targets' context, and the
+    # optimiser state per cell at its own shapes (all three: same numbers)
     layer_update: str = "vmap"
     dqn_layers: tuple[int, ...] = ()  # empty: widths matched to the LF net
     # ---- learning ----------------------------------------------------------

@@ -88,6 +88,13 @@ def init_network(key: jax.Array, spec: NetSpec) -> dict:
     return jax.tree.map(lambda *xs: jnp.stack(xs), *cells)
 
 
+def cells_of(params: dict, spec: NetSpec) -> list[dict]:
+    """The stacked, padded parameters as L per-cell dicts at their own shapes."""
+    return [
+        unpad_cell(jax.tree.map(lambda a, l=l: a[l], params), spec.input_dim(l), w) for l, w in enumerate(spec.widths)
+    ]
+
+
 def zero_context(spec: NetSpec) -> Context:
     return Context(h=jnp.zeros((spec.num_cells, spec.w_max), jnp.float32))
 
@@ -123,9 +130,8 @@ def network_step(params: dict, spec: NetSpec, ctx: Context, x: jax.Array) -> Ste
     # so outputs are the same; they are padded back for the stacked carry.
     hs, qs, us = [], [], []
     below = x
-    for l, w in enumerate(spec.widths):
+    for l, (w, p_l) in enumerate(zip(spec.widths, cells_of(params, spec), strict=True)):
         d_in = spec.input_dim(l)
-        p_l = unpad_cell(jax.tree.map(lambda a, l=l: a[l], params), d_in, w)
         u = cell_input(spec, l, x, below, ctx.h)
         h, q = cell_apply(p_l, u, spec.cell)
         hs.append(jnp.pad(h, (0, spec.w_max - w)))

@@ -166,6 +166,11 @@ def test_interrupted_sweep_resumes_to_the_same_result(tiny_root, tmp_path, monke
     d = exprun.run_dir(tmp_path, RunSpec("cartpole", "lf", "tiny"))
     assert exprun.run_status(d) == "partial"
     monkeypatch.setattr(lfrun.MetricsWriter, "write", real_write)
+    # meanwhile the preset moved to another layer_update (same numbers, another
+    # optimiser-state layout): the run resumes with the layout it started with
+    assert json.loads((d / "config.json").read_text())["layer_update"] == "loop"
+    real_overrides = exprun.run_overrides
+    monkeypatch.setattr(exprun, "run_overrides", lambda spec: dict(real_overrides(spec), layer_update="fused"))
     assert exprun.main(argv) == 0
     ref = exprun.run_dir(tiny_root, RunSpec("cartpole", "lf", "tiny"))
     assert (d / "metrics.csv").read_text() == (ref / "metrics.csv").read_text()

@@ -1,5 +1,7 @@
 """No error signal crosses cells; the vmapped update equals a per-cell loop."""
 
+import dataclasses
+
 import jax
 import numpy as np
 import pytest
@@ -107,3 +109,28 @@ def test_unpadded_loop_equals_vmapped_update(attention):
     # the padding's gradients are exactly zero in both
     m = out_masks(spec)
     assert np.all(np.asarray(g_l["w_in"])[m[:, None, :].repeat(spec.d_in_max, 1) == 0] == 0)
+
+
+@pytest.mark.parametrize("case", CASES, ids=lambda c: "-".join(map(str, c.values())))
+def test_fused_update_equals_vmapped_update(case):
+    """layer_update=fused (gradients from the targets' forward, per-cell optimiser
+    state) takes the vmapped update's steps: three updates, params and metrics."""
+    cfg, spec, params, target, batch = setup(dict(case, max_grad_norm=0.5))
+    agents = {k: lf.make_lf_agent(dataclasses.replace(cfg, layer_update=k), 5, 3) for k in ("vmap", "fused")}
+    out = {}
+    for k, agent in agents.items():
+        p, s = params, agent.init_opt(params)
+        step = jax.jit(lambda p, s, agent=agent: agent.update(p, target, s, batch))
+        for _ in range(3):
+            p, s, m = step(p, s)
+        out[k] = (p, m)
+    (p_v, m_v), (p_f, m_f) = out["vmap"], out["fused"]
+    np.testing.assert_allclose(m_f.loss, m_v.loss, rtol=1e-5)
+    np.testing.assert_allclose(m_f.q_mean, m_v.q_mean, rtol=1e-5, atol=1e-7)
+    for k in p_v:
+        assert p_f[k].shape == p_v[k].shape
+        np.testing.assert_allclose(p_f[k], p_v[k], rtol=1e-5, atol=1e-6, err_msg=k)
+    # and it did move: the three updates are not a no-op
+    assert any(np.any(np.asarray(p_f[k] != params[k])) for k in params)
+    # the padding is still exactly zero
+    np.testing.assert_array_equal(np.asarray(p_f["w_in"])[2][:, 3:], 0.0)

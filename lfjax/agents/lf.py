@@ -25,8 +25,18 @@ import jax.numpy as jnp
 
 from lfjax import losses
 from lfjax.agents.base import Agent, UpdateMetrics, apply_updates, make_optimizer
-from lfjax.cells import CellSpec, cell_apply, init_cell, pad_cell, unpad_cell
-from lfjax.network import Context, NetSpec, burn_in, init_network, network_step, out_masks, zero_context
+from lfjax.cells import CellSpec, cell_apply, init_cell, pad_cell
+from lfjax.network import (
+    Context,
+    NetSpec,
+    burn_in,
+    cell_input,
+    cells_of,
+    init_network,
+    network_step,
+    out_masks,
+    zero_context,
+)
 from lfjax.replay import Transition
 
 
@@ -133,16 +143,68 @@ def local_grads_unpadded(params, spec: NetSpec, u, a_tm1, y, loss_kind: str):
     """
     fn = jax.value_and_grad(partial(cell_loss, cell=spec.cell, loss_kind=loss_kind, mask_l=None), has_aux=True)
     outs = []
-    for l, w in enumerate(spec.widths):
-        d_in = spec.input_dim(l)
-        p_l = unpad_cell(jax.tree.map(lambda x, l=l: x[l], params), d_in, w)
-        (loss, q), g = fn(p_l, u[:, l, :d_in], a_tm1, y[:, l])
+    for l, p_l in enumerate(cells_of(params, spec)):
+        (loss, q), g = fn(p_l, u[:, l, : spec.input_dim(l)], a_tm1, y[:, l])
         outs.append((loss, q, pad_cell(g, spec.d_in_max, spec.w_max)))
     grads = jax.tree.map(lambda *g: jnp.stack(g), *[g for _, _, g in outs])
     return grads, jnp.stack([o[0] for o in outs]), jnp.stack([o[1] for o in outs])
 
 
 LAYER_UPDATES = {"vmap": local_grads, "loop": local_grads_unpadded}
+
+
+def fused_grads(
+    params, target_params, spec: NetSpec, batch: Transition, gamma, double_q: bool, mode: str, loss_kind: str
+):
+    """:func:`prepare` and the local gradients in one pass (``layer_update=fused``).
+
+    ``prepare`` runs the online stack over s_t only to get every cell's input,
+    and the gradient pass runs each cell forward again from that input. Here
+    each cell's forward over s_t is ``jax.vjp``'d at the cell's own widths as
+    the stack is walked, so the residuals of that one forward serve the
+    gradient once the targets (which need all of h_t) are known: one forward
+    of the stack fewer per update, same numbers.
+
+    Returns per-cell *unpadded* gradients (a list of L dicts), loss [L], q_mean [L].
+    """
+    ctx = sampled_context(params, spec, batch, mode)
+    x_t = batch.obs[:, -1].astype(jnp.float32)  # [B, D]
+    a_tm1 = batch.action[:, -1]
+    below, hs, qs, vjps = x_t, [], [], []
+    for l, (w, p_l) in enumerate(zip(spec.widths, cells_of(params, spec), strict=True)):
+        u_l = jax.vmap(partial(cell_input, spec, l))(x_t, below, ctx.h)  # [B, D_in(l)], constants
+
+        def fwd(p, u_l=u_l):
+            h, q = jax.vmap(partial(cell_apply, p, spec=spec.cell))(u_l)
+            return q, h  # h is aux: it feeds other cells only through stop_gradient
+
+        q_l, vjp_l, h_l = jax.vjp(fwd, p_l, has_aux=True)
+        hs.append(jnp.pad(h_l, ((0, 0), (0, spec.w_max - w))))
+        qs.append(q_l)
+        vjps.append(vjp_l)
+        below = h_l
+    ctx_t = Context(h=jax.lax.stop_gradient(jnp.stack(hs, axis=1)))  # [B, L, W_max]
+    y = cell_targets(params, target_params, spec, ctx_t, batch, gamma, double_q)  # [B, L]
+
+    def loss_of_q(q_tm1, y_l):
+        td = jax.vmap(losses.td_error)(q_tm1, a_tm1, y_l)
+        return jnp.mean(losses.td_loss(td, loss_kind))
+
+    grads, loss, q_mean = [], [], []
+    for l in range(spec.num_cells):
+        loss_l, dq_l = jax.value_and_grad(loss_of_q)(qs[l], y[:, l])
+        grads.append(vjps[l](dq_l)[0])
+        loss.append(loss_l)
+        q_mean.append(jnp.mean(jnp.take_along_axis(qs[l], a_tm1[:, None], axis=1)[:, 0]))
+    return grads, jnp.stack(loss), jnp.stack(q_mean)
+
+
+def add_to_cell(params, l: int, delta: dict):
+    """``params`` with cell ``l``'s real corner (the shape of ``delta``'s leaves) moved by ``delta``."""
+    return {
+        k: (x.at[(l, *(slice(0, n) for n in delta[k].shape))].add(delta[k]) if k in delta else x)
+        for k, x in params.items()
+    }
 
 
 def prepare(params, target_params, spec: NetSpec, batch: Transition, gamma: float, double_q: bool, mode: str):
@@ -186,19 +248,36 @@ def make_lf_agent(cfg, obs_dim: int, num_actions: int) -> Agent:
     spec = net_spec(cfg, obs_dim, num_actions)
     opt = make_optimizer(cfg)
     mode = cfg.context
-    layer_grads = LAYER_UPDATES[cfg.layer_update]
 
     def act(params, ctx: Context, obs):
         out = network_step(params, spec, ctx, obs)
         return out.q, Context(h=out.h)
 
-    def update(params, target_params, opt_state, batch: Transition, hyper=None):
+    def update_stacked(params, target_params, opt_state, batch: Transition, hyper=None):
         lr, gamma = (cfg.lr, cfg.gamma) if hyper is None else (hyper.lr, hyper.gamma)
         u, a, y = prepare(params, target_params, spec, batch, gamma, cfg.double_q, mode)
-        grads, loss, q_mean = layer_grads(params, spec, u, a, y, cfg.loss)
+        grads, loss, q_mean = LAYER_UPDATES[cfg.layer_update](params, spec, u, a, y, cfg.loss)
         direction, opt_state = jax.vmap(opt.update)(grads, opt_state, params)
         params = apply_updates(params, direction, lr)
         return params, opt_state, UpdateMetrics(loss=loss, q_mean=q_mean)
+
+    # fused: the optimiser's state is kept per cell at the cell's own shapes, so
+    # Adam reads and writes only real parameters (the padded stack holds about
+    # twice as many), and the stacked parameters change only in their real corner.
+    def init_opt_cells(params):
+        return tuple(opt.init(p_l) for p_l in cells_of(params, spec))
+
+    def update_fused(params, target_params, opt_state, batch: Transition, hyper=None):
+        lr, gamma = (cfg.lr, cfg.gamma) if hyper is None else (hyper.lr, hyper.gamma)
+        grads, loss, q_mean = fused_grads(params, target_params, spec, batch, gamma, cfg.double_q, mode, cfg.loss)
+        new_state = []
+        for l, (g_l, s_l, p_l) in enumerate(zip(grads, opt_state, cells_of(params, spec), strict=True)):
+            d_l, s_l = opt.update(g_l, s_l, p_l)
+            params = add_to_cell(params, l, jax.tree.map(lambda d: (-lr) * d, d_l))
+            new_state.append(s_l)
+        return params, tuple(new_state), UpdateMetrics(loss=loss, q_mean=q_mean)
+
+    fused = cfg.layer_update == "fused"
 
     return Agent(
         name=cfg.agent,
@@ -207,8 +286,8 @@ def make_lf_agent(cfg, obs_dim: int, num_actions: int) -> Agent:
         init=lambda key: init_network(key, spec),
         init_context=lambda: zero_context(spec),
         act=act,
-        init_opt=jax.vmap(opt.init),
-        update=update,
+        init_opt=init_opt_cells if fused else jax.vmap(opt.init),
+        update=update_fused if fused else update_stacked,
         context_shape=(spec.num_cells, spec.w_max) if mode == "stored" else None,
         seq_len=1 if mode == "stored" else cfg.context_len + 1,
         num_params=num_params(spec),
