@@ -262,10 +262,14 @@ def sharded_fns(trainer, layout) -> RunFns:
         _, k_eval = split_run_key(jax.random.wrap_key_data(key_data))
         return trainer.evaluate(params, k_eval)
 
+    # A chunk consumes the state it is given: without donation every call
+    # allocates (and the OS zero-fills) a second copy of the replay, which for
+    # the cpu preset is ~0.2 GB per seed; on 2 cores that was most of a short
+    # chunk's time (benchmarks.throughput, seed scaling).
     return RunFns(
         init=sharding.shard_runs(layout, init, (True, True)),
-        warmup_chunk=sharding.shard_runs(layout, trainer.warmup_chunk, (True, False)),
-        train_chunk=sharding.shard_runs(layout, trainer.train_chunk, (True, False)),
+        warmup_chunk=sharding.shard_runs(layout, trainer.warmup_chunk, (True, False), donate=(0,)),
+        train_chunk=sharding.shard_runs(layout, trainer.train_chunk, (True, False), donate=(0,)),
         evaluate=sharding.shard_runs(layout, evaluate, (True, True)),
     )
 
@@ -378,15 +382,17 @@ def run(cfg: Config, out: Path, resume: bool = False) -> dict:
         dynamic_ncols=True,
     )
     t_train = time.time()
-    c = start
+    written = start  # chunks whose metrics rows are in metrics.csv
+    pending = None  # metrics of the chunk `state` has just finished, not yet written
     try:
         for c in range(start, shape.num_chunks):
-            new_state, m = (fns.warmup_chunk if c < shape.warmup_chunks else fns.train_chunk)(state, c)
-            m = sharding.local(layout, m)
+            # `state` is donated: from this call on only its result exists
+            state, pending = (fns.warmup_chunk if c < shape.warmup_chunks else fns.train_chunk)(state, c)
+            m = sharding.local(layout, pending)
             if c >= shape.warmup_chunks:
-                check_finite(m, sharding.local(layout, new_state.params), (c + 1) * shape.chunk_steps, labels)
-            writer.write(m, labels)  # before the state moves on: resume trims rows past the checkpoint
-            state = new_state
+                check_finite(m, sharding.local(layout, state.params), (c + 1) * shape.chunk_steps, labels)
+            writer.write(m, labels)
+            written, pending = c + 1, None
             if ck_every and (c + 1) % ck_every == 0 and c + 1 < shape.num_chunks:
                 save_state(pdir, to_host(layout, state), c + 1)
             r = np.asarray(m.return_mean)[:n_mine]
@@ -396,10 +402,22 @@ def run(cfg: Config, out: Path, resume: bool = False) -> dict:
             bar.set_postfix_str(f"return {_fmt(ret)}")
     except KeyboardInterrupt:
         bar.close()
+        if any(x.is_deleted() for x in jax.tree.leaves(state)):
+            # stopped inside the call that consumed the state and before its result arrived
+            writer.close()
+            print(
+                f"lfjax: interrupted while a chunk was being dispatched; {out} keeps its last periodic "
+                f"checkpoint (if any) and the metrics up to it (resume={out})",
+                file=sys.stderr,
+            )
+            raise
+        # `state` is the latest: the one a chunk was given, or the one it returned
+        done = int(np.asarray(sharding.local(layout, state.env_steps))[0]) // shape.chunk_steps
+        if done > written and pending is not None:  # its metrics row first, as after every chunk
+            writer.write(sharding.local(layout, pending), labels)
         writer.close()
-        # the state after the last finished chunk: resume continues from there
         host = to_host(layout, state)
-        save_state(pdir, host, c)
+        save_state(pdir, host, done)
         save_params(pdir, jax.tree.map(lambda x: x[:n_mine], host.params), cfg, trainer, labels)
         print(f"lfjax: interrupted; checkpoint, metrics and parameters are in {out} (resume={out})", file=sys.stderr)
         raise

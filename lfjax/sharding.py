@@ -128,14 +128,16 @@ def local(layout: Layout, tree):
     return jax.tree.map(get, tree)
 
 
-def shard_runs(layout: Layout, fn, batched_args: tuple[bool, ...]):
+def shard_runs(layout: Layout, fn, batched_args: tuple[bool, ...], donate: tuple[int, ...] = ()):
     """``jit(shard_map(vmap(fn)))``: arguments flagged True carry the run axis,
-    the others (e.g. a chunk index) are the same for every run."""
+    the others (e.g. a chunk index) are the same for every run; arguments in
+    ``donate`` are consumed by the call (their buffers become the outputs')."""
     in_axes = tuple(0 if b else None for b in batched_args)
     specs = tuple(P("runs") if b else P() for b in batched_args)
     # no collectives: runs never talk, so the replication checks have nothing to check
     return jax.jit(
         jax.shard_map(
             jax.vmap(fn, in_axes=in_axes), mesh=layout.mesh, in_specs=specs, out_specs=P("runs"), check_vma=False
-        )
+        ),
+        donate_argnums=donate,
     )

@@ -371,11 +371,15 @@ class SeedBatched(NamedTuple):
 
 
 def seed_batched(t: Trainer) -> SeedBatched:
-    """What a driver (the CLI, the benchmarks) calls chunk by chunk."""
+    """What a driver (the benchmarks, a notebook) calls chunk by chunk.
+
+    The chunks consume (donate) the state they are given, so the replay is
+    not copied per call: use the state they return, not the one passed in.
+    """
     return SeedBatched(
         init=jax.jit(jax.vmap(t.init)),
-        warmup_chunk=jax.jit(jax.vmap(t.warmup_chunk, in_axes=(0, None))),
-        train_chunk=jax.jit(jax.vmap(t.train_chunk, in_axes=(0, None))),
+        warmup_chunk=jax.jit(jax.vmap(t.warmup_chunk, in_axes=(0, None)), donate_argnums=0),
+        train_chunk=jax.jit(jax.vmap(t.train_chunk, in_axes=(0, None)), donate_argnums=0),
         evaluate=jax.jit(jax.vmap(t.evaluate)),
     )
 

@@ -137,3 +137,54 @@ def test_checkpoint_without_hyper_resumes_exactly(reference, tmp_path):
     assert res.returncode == 0, res.stderr
     assert rows(out) == rows(reference)
     shutil.rmtree(out)
+
+
+@pytest.mark.parametrize("where", ["after_chunk", "mid_dispatch"])
+def test_interrupt_around_a_donated_chunk_loses_nothing_past_a_checkpoint(reference, tmp_path, monkeypatch, where):
+    """Chunks consume (donate) the state. Interrupted after a chunk returned but
+    before its metrics were written: the handler writes them and checkpoints the
+    new state. Interrupted inside the call, after the state was consumed: the
+    last periodic checkpoint stays as it was. Either way resume gives the
+    uninterrupted run."""
+    from lfjax import run as lfrun
+    from lfjax.config import make_config, parse_overrides
+
+    real = lfrun.sharded_fns
+    calls = {"n": 0}
+
+    def fns_that_stop(trainer, layout):
+        fns = real(trainer, layout)
+
+        def train_chunk(state, c):
+            out = fns.train_chunk(state, c)  # the state is consumed here
+            calls["n"] += 1
+            if calls["n"] == 9:
+                if where == "mid_dispatch":
+                    raise KeyboardInterrupt  # the result never reaches the driver
+                lfrun.MetricsWriter.write = write_once_interrupted
+            return out
+
+        def write_once_interrupted(self, *a):
+            lfrun.MetricsWriter.write = real_write  # Ctrl-C once, here; the handler writes normally
+            raise KeyboardInterrupt
+
+        return fns._replace(train_chunk=train_chunk)
+
+    real_write = lfrun.MetricsWriter.write
+    monkeypatch.setattr(lfrun, "sharded_fns", fns_that_stop)
+    monkeypatch.setattr(lfrun.MetricsWriter, "write", real_write)
+    out = tmp_path / "run"
+    cfg = make_config(parse_overrides([*RUN, f"out={out}", "checkpoint_every=4000"]))
+    with pytest.raises(KeyboardInterrupt):
+        lfrun.run(cfg, out)
+    monkeypatch.setattr(lfrun.MetricsWriter, "write", real_write)
+    monkeypatch.setattr(lfrun, "sharded_fns", real)
+    from flax import serialization
+
+    # 1 warm-up chunk, then the 9th train chunk: done (after_chunk) or lost (mid_dispatch)
+    ck = serialization.msgpack_restore((out / "checkpoint" / "state.msgpack").read_bytes())
+    assert int(ck["chunk"]) == (10 if where == "after_chunk" else 8)  # 8: the periodic one, untouched
+    assert len(rows(out)) - 1 == 2 * (10 if where == "after_chunk" else 9)  # 2 seeds; resume trims to the checkpoint
+    res = run_cli(f"resume={out}", "progress=false")
+    assert res.returncode == 0, res.stderr
+    assert rows(out) == rows(reference)
