@@ -119,10 +119,19 @@ def bench_vmap_vs_loop(layers, spec, repeats, batch=256):
     return res
 
 
-def bench_train(cfg, repeats=1, chunks=2):
-    """Env steps per second of the harness's train chunks (after warm-up and compile)."""
+def bench_train(cfg, repeats=1, chunks=2, donate=True):
+    """Env steps per second of the harness's train chunks (after warm-up and compile).
+
+    ``donate=False``: the chunks keep their input state (a second replay per call),
+    as lfjax's driver did before it donated; for the side-by-side row.
+    """
     t = make_trainer(cfg)
     fns = seed_batched(t)
+    if not donate:
+        fns = fns._replace(
+            warmup_chunk=jax.jit(jax.vmap(t.warmup_chunk, in_axes=(0, None))),
+            train_chunk=jax.jit(jax.vmap(t.train_chunk, in_axes=(0, None))),
+        )
     k_init, _ = jax.vmap(split_run_key)(seed_keys(cfg.seed, cfg.num_seeds))
     state = fns.init(k_init)
     warm, train = fns.warmup_chunk, fns.train_chunk
@@ -261,12 +270,15 @@ def main(argv=None):
         )
         vm = bench_train(make_config(dict(base, num_seeds=n)))
         one = bench_train(make_config(dict(base, num_seeds=1)))
+        kept = bench_train(make_config(dict(base, num_seeds=n)), donate=False)
         res["seed_scaling"].append(
             dict(
                 seeds=n,
                 vmapped_steps_per_s=vm["env_steps_per_s"],
                 sequential_steps_per_s=one["env_steps_per_s"],
                 speedup=vm["env_steps_per_s"] / one["env_steps_per_s"],
+                vmapped_not_donated_steps_per_s=kept["env_steps_per_s"],
+                donation_speedup=vm["env_steps_per_s"] / kept["env_steps_per_s"],
             )
         )
         print(res["seed_scaling"][-1], flush=True)
@@ -370,13 +382,13 @@ def render_md(res, json_name):
         "",
         "## Seed scaling (tiny LF run)",
         "",
-        "| seeds | vmapped steps/s | 1 seed steps/s | speedup |",
-        "|---|---|---|---|",
+        "| seeds | vmapped steps/s | 1 seed steps/s | speedup | vmapped, state not donated | donation gain |",
+        "|---|---|---|---|---|---|",
     ]
     for r in res["seed_scaling"]:
         lines.append(
             f"| {r['seeds']} | {r['vmapped_steps_per_s']:.0f} | {r['sequential_steps_per_s']:.0f} | "
-            f"{r['speedup']:.2f}x |"
+            f"{r['speedup']:.2f}x | {r['vmapped_not_donated_steps_per_s']:.0f} | {r['donation_speedup']:.2f}x |"
         )
     if "sweep_devices" in res:
         sd = res["sweep_devices"]
