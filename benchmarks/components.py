@@ -2,10 +2,13 @@
 
     python -m benchmarks.components [--layers 256,128,128] [--batch 256]
 
-Times (compiled, median of repeats, ms): one network forward over the batch,
+Times (compiled, median of repeats, ms; whole updates per update, timed ten
+at a time inside a ``lax.scan`` as in training): one network forward over the batch,
 ``prepare`` (the forwards that give every cell's input and target), the
 cells' local gradients vmapped over the padded layer axis, the same cell by
-cell at their own widths, and the whole update both ways, next to DQN's.
+cell at their own widths, ``fused_grads`` (the forward that gives the targets'
+context also gives the gradients), and the whole update each way
+(``layer_update=vmap|loop|fused``), next to DQN's.
 """
 
 from __future__ import annotations
@@ -21,6 +24,25 @@ from lfjax import envs
 from lfjax.agents import lf, make_agent
 from lfjax.config import make_config
 from lfjax.network import network_step
+
+SCAN = 10  # whole updates are timed SCAN at a time inside a scan, as in training
+
+
+def in_scan(agent, batch):
+    """``SCAN`` updates in one ``lax.scan``: the parameters and optimiser state
+    are a loop carry, updated in place, as in the harness (a lone jitted
+    update must copy its non-donated inputs, which favours other layouts)."""
+
+    @jax.jit
+    def many(params, opt_state):
+        def body(c, _):
+            p, o = c
+            p, o, _ = agent.update(p, params, o, batch)
+            return (p, o), None
+
+        return jax.lax.scan(body, (params, opt_state), None, SCAN)[0]
+
+    return many
 
 
 def main(argv=None) -> dict:
@@ -52,18 +74,19 @@ def main(argv=None) -> dict:
         "lf prepare (3 forwards)": (jax.jit(lambda p: lf.prepare(p, p, ns, b, 0.99, True, "stored")), (p,)),
         "lf local grads, vmap (padded)": (jax.jit(lambda p: lf.local_grads(p, ns, u, a, y, "mse")), (p,)),
         "lf local grads, loop (own widths)": (jax.jit(lambda p: lf.local_grads_unpadded(p, ns, u, a, y, "mse")), (p,)),
-        "lf update, layer_update=vmap": (jax.jit(lambda p, o: vmap_agent.update(p, p, o, b)), (p, o)),
-        "lf update, layer_update=loop": (jax.jit(lambda p, o: loop_agent.update(p, p, o, b)), (p, o)),
+        "lf update, layer_update=vmap": (in_scan(vmap_agent, b), (p, o)),
+        "lf update, layer_update=loop": (in_scan(loop_agent, b), (p, o)),
         "lf fused grads (prepare + grads)": (
             jax.jit(lambda p: lf.fused_grads(p, p, ns, b, 0.99, True, "stored", "mse")),
             (p,),
         ),
-        "lf update, layer_update=fused": (jax.jit(lambda p, o: fused_agent.update(p, p, o, b)), (p, fo)),
-        "dqn update (matched)": (jax.jit(lambda p, o: dqn.update(p, p, o, b)), (pd, od)),
+        "lf update, layer_update=fused": (in_scan(fused_agent, b), (p, fo)),
+        "dqn update (matched)": (in_scan(dqn, b), (pd, od)),
     }
     res = dict(layers=list(layers), batch=args.batch, lf_params=agent.num_params, dqn_params=dqn.num_params, ms={})
     for name, (f, fargs) in fns.items():
-        res["ms"][name] = timeit(f, *fargs, repeats=args.repeats, inner=5)[2] * 1e3
+        per_call = SCAN if " update" in name else 1
+        res["ms"][name] = timeit(f, *fargs, repeats=args.repeats, inner=5)[2] * 1e3 / per_call
         print(f"{name:36s} {res['ms'][name]:8.2f} ms", flush=True)
     d = res["ms"]["dqn update (matched)"]
     for k in ("vmap", "loop", "fused"):

@@ -168,9 +168,10 @@ def test_interrupted_sweep_resumes_to_the_same_result(tiny_root, tmp_path, monke
     monkeypatch.setattr(lfrun.MetricsWriter, "write", real_write)
     # meanwhile the preset moved to another layer_update (same numbers, another
     # optimiser-state layout): the run resumes with the layout it started with
-    assert json.loads((d / "config.json").read_text())["layer_update"] == "loop"
+    started_with = json.loads((d / "config.json").read_text())["layer_update"]
+    other = "vmap" if started_with == "fused" else "fused"  # the optimiser state's layout differs
     real_overrides = exprun.run_overrides
-    monkeypatch.setattr(exprun, "run_overrides", lambda spec: dict(real_overrides(spec), layer_update="fused"))
+    monkeypatch.setattr(exprun, "run_overrides", lambda spec: dict(real_overrides(spec), layer_update=other))
     assert exprun.main(argv) == 0
     ref = exprun.run_dir(tiny_root, RunSpec("cartpole", "lf", "tiny"))
     assert (d / "metrics.csv").read_text() == (ref / "metrics.csv").read_text()
