@@ -14,6 +14,11 @@ The update (DESIGN 1.3, 1.4):
    slices, so one ``jax.vmap(jax.value_and_grad(cell_loss))`` over the layer
    axis gives all L gradients at once; the optimiser is vmapped too, so
    nothing (not even global-norm clipping) couples the cells.
+
+``layer_update`` picks how step 3 runs (same numbers, tested): ``vmap`` as
+above; ``loop``, cell by cell at each cell's own widths; ``fused``, cell by
+cell with each gradient taken from the vjp of step 1's forward (see
+:func:`fused_grads`), the optimiser state per cell.
 """
 
 from __future__ import annotations
