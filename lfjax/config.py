@@ -165,10 +165,11 @@ _CPU_LF = dict(
     # the mean of the cells of the same network gave 16.4-16.7 (two runs with
     # act_on=top, see README); the cells still learn only from their own losses.
     act_on="mean",
-    # Cell by cell at each cell's own widths: on this CPU the local gradients of
-    # [128, 64, 64] padded into one vmap cost more than the same cells one after
-    # another unpadded (python -m benchmarks.components); the numbers are the same.
-    layer_update="loop",
+    # Cell by cell at each cell's own widths, each gradient from the forward that
+    # gives the targets' context: on this CPU the fastest of the three (LF update
+    # in a scan, [128, 64, 64], batch 128: vmap 6.9, loop 4.8, fused 4.5 ms;
+    # python -m benchmarks.components --layers 128,64,64 --batch 128); same numbers.
+    layer_update="fused",
 )
 
 PRESET_OVERRIDES: dict[tuple[str, str], dict] = {
