@@ -19,30 +19,13 @@ import json
 import jax
 import jax.numpy as jnp
 
-from benchmarks.throughput import fake_batch, timeit
+from benchmarks.throughput import fake_batch, timeit, updates_in_scan
 from lfjax import envs
 from lfjax.agents import lf, make_agent
 from lfjax.config import make_config
 from lfjax.network import network_step
 
 SCAN = 10  # whole updates are timed SCAN at a time inside a scan, as in training
-
-
-def in_scan(agent, batch):
-    """``SCAN`` updates in one ``lax.scan``: the parameters and optimiser state
-    are a loop carry, updated in place, as in the harness (a lone jitted
-    update must copy its non-donated inputs, which favours other layouts)."""
-
-    @jax.jit
-    def many(params, opt_state):
-        def body(c, _):
-            p, o = c
-            p, o, _ = agent.update(p, params, o, batch)
-            return (p, o), None
-
-        return jax.lax.scan(body, (params, opt_state), None, SCAN)[0]
-
-    return many
 
 
 def main(argv=None) -> dict:
@@ -61,7 +44,7 @@ def main(argv=None) -> dict:
     dqn = make_agent(make_config(layers=layers, batch_size=args.batch, agent="dqn"), spec)
     ns = lf.net_spec(cfg, spec.obs_dim, spec.num_actions)
     p = agent.init(jax.random.key(0))
-    o = agent.init_opt(p)
+    o = vmap_agent.init_opt(p)  # the stacked layout (vmap and loop); fused keeps its own
     fo = fused_agent.init_opt(p)
     b = fake_batch(agent, spec, args.batch, 1)
     ctx = lf.sampled_context(p, ns, b, "stored")
@@ -74,14 +57,14 @@ def main(argv=None) -> dict:
         "lf prepare (3 forwards)": (jax.jit(lambda p: lf.prepare(p, p, ns, b, 0.99, True, "stored")), (p,)),
         "lf local grads, vmap (padded)": (jax.jit(lambda p: lf.local_grads(p, ns, u, a, y, "mse")), (p,)),
         "lf local grads, loop (own widths)": (jax.jit(lambda p: lf.local_grads_unpadded(p, ns, u, a, y, "mse")), (p,)),
-        "lf update, layer_update=vmap": (in_scan(vmap_agent, b), (p, o)),
-        "lf update, layer_update=loop": (in_scan(loop_agent, b), (p, o)),
+        "lf update, layer_update=vmap": (updates_in_scan(vmap_agent, b, SCAN), (p, o)),
+        "lf update, layer_update=loop": (updates_in_scan(loop_agent, b, SCAN), (p, o)),
         "lf fused grads (prepare + grads)": (
             jax.jit(lambda p: lf.fused_grads(p, p, ns, b, 0.99, True, "stored", "mse")),
             (p,),
         ),
-        "lf update, layer_update=fused": (in_scan(fused_agent, b), (p, fo)),
-        "dqn update (matched)": (in_scan(dqn, b), (pd, od)),
+        "lf update, layer_update=fused": (updates_in_scan(fused_agent, b, SCAN), (p, fo)),
+        "dqn update (matched)": (updates_in_scan(dqn, b, SCAN), (pd, od)),
     }
     res = dict(layers=list(layers), batch=args.batch, lf_params=agent.num_params, dqn_params=dqn.num_params, ms={})
     for name, (f, fargs) in fns.items():

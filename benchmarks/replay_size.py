@@ -13,27 +13,14 @@ from __future__ import annotations
 
 import json
 
-from benchmarks.throughput import bench_train
+from benchmarks.throughput import TINY_RUN, bench_train
 from lfjax.config import make_config
-
-BASE = dict(
-    agent="lf",
-    env="breakout",
-    progress=False,
-    layers=(32, 16),
-    total_steps=8000,
-    learning_starts=2000,
-    log_interval=2000,
-    num_envs=4,
-    batch_size=32,
-    train_every=4,
-)
 
 
 def main() -> list[dict]:
     rows = []
     for buffer_size in (8_000, 200_000):
-        r = {n: bench_train(make_config(dict(BASE, num_seeds=n, buffer_size=buffer_size))) for n in (1, 16)}
+        r = {n: bench_train(make_config(dict(TINY_RUN, num_seeds=n, buffer_size=buffer_size))) for n in (1, 16)}
         rows.append(
             dict(
                 buffer_size=buffer_size,

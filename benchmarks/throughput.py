@@ -69,22 +69,45 @@ def fake_batch(agent, spec, batch, seq_len):
     )
 
 
+def updates_in_scan(agent, batch, n):
+    """``n`` updates in one jitted ``lax.scan``: the parameters and optimiser
+    state are a loop carry, updated in place, as in the harness (a lone jitted
+    update must copy its non-donated inputs, which favours other layouts)."""
+
+    @jax.jit
+    def many(params, opt_state):
+        def body(c, _):
+            p, o = c
+            p, o, _ = agent.update(p, params, o, batch)
+            return (p, o), None
+
+        return jax.lax.scan(body, (params, opt_state), None, n)[0]
+
+    return many
+
+
+# A tiny LF run on Breakout (seed scaling, benchmarks.replay_size)
+TINY_RUN = dict(
+    agent="lf",
+    env="breakout",
+    progress=False,
+    layers=(32, 16),
+    total_steps=8000,
+    learning_starts=2000,
+    log_interval=2000,
+    num_envs=4,
+    batch_size=32,
+    train_every=4,
+)
+
+
 def bench_update(cfg, spec, repeats):
     agent = make_agent(cfg, spec)
     params = agent.init(jax.random.key(0))
     opt = agent.init_opt(params)
     batch = fake_batch(agent, spec, cfg.batch_size, agent.seq_len)
     n = 20
-
-    @jax.jit
-    def many(params, opt):
-        def body(c, _):
-            p, o = c
-            p, o, _ = agent.update(p, params, o, batch)
-            return (p, o), None
-
-        return jax.lax.scan(body, (params, opt), None, n)[0]
-
+    many = updates_in_scan(agent, batch, n)
     comp, best, med = timeit(many, params, opt, repeats=repeats)
     acc = accounting(cfg, spec)
     return dict(
@@ -255,19 +278,8 @@ def main(argv=None):
 
     # 5. seed scaling: N seeds vmapped vs N one after another
     res["seed_scaling"] = []
+    base = TINY_RUN
     for n in (1, 2) if q else (1, 4, 16):
-        base = dict(
-            agent="lf",
-            env="breakout",
-            progress=False,
-            layers=(32, 16),
-            total_steps=8000,
-            learning_starts=2000,
-            log_interval=2000,
-            num_envs=4,
-            batch_size=32,
-            train_every=4,
-        )
         vm = bench_train(make_config(dict(base, num_seeds=n)))
         one = bench_train(make_config(dict(base, num_seeds=1)))
         kept = bench_train(make_config(dict(base, num_seeds=n)), donate=False)
