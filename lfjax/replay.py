@@ -93,7 +93,20 @@ class Buffer(NamedTuple):
         t_end = (oldest + offset) % self.capacity
         env = jax.random.randint(k_e, (b,), 0, self.num_envs)
         times = (t_end[:, None] - (s - 1) + jnp.arange(s)[None, :]) % self.capacity  # [B, S]
-        return jax.tree.map(lambda d: d[times, env[:, None]], state.data)
+
+        def gather(data):
+            return jax.tree.map(lambda d: d[times, env[:, None]], data)
+
+        # The gather runs inside a conditional (its predicate always holds) only
+        # to keep it a computation of its own. Otherwise XLA CPU may fuse the
+        # replay write that precedes it into the gather, computing the write
+        # twice, and then copies the whole written leaf to keep both versions,
+        # twice per block: with the MinAtar DQN (one update per env step) that was
+        # the 40 MB obs leaf, 2.1 ms of a 4 ms step (benchmarks/NOTES.md).
+        def nothing(data):
+            return jax.tree.map(jnp.zeros_like, jax.eval_shape(gather, data))
+
+        return jax.lax.cond(t > 0, gather, nothing, state.data)
 
 
 def make_buffer(buffer_size: int, num_envs: int, batch_size: int, seq_len: int) -> Buffer:

@@ -34,6 +34,28 @@ def test_dqn_minatar_param_count_by_hand(game):
     assert accounting(cfg, spec).num_params == conv + dense + out
 
 
+@pytest.mark.parametrize("channels", [4, 10])
+def test_patch_conv_is_flax_conv(channels):
+    # same parameter tree and initial values, same outputs and input/kernel gradients
+    import flax.linen as nn
+
+    from lfjax.agents.dqn import PatchConv3x3
+
+    x = jax.random.normal(jax.random.key(0), (5, 10, 10, channels))
+    ref, ours = nn.Conv(16, (3, 3), strides=1, padding="VALID"), PatchConv3x3(16)
+    p_ref, p_ours = ref.init(jax.random.key(1), x), ours.init(jax.random.key(1), x)
+    jax.tree.map(np.testing.assert_array_equal, p_ref, p_ours)
+    p = jax.tree.map(lambda k: k + 0.1 * jax.random.normal(jax.random.key(2), k.shape), p_ref)  # non-zero bias
+    np.testing.assert_allclose(ours.apply(p, x), ref.apply(p, x), rtol=1e-5, atol=1e-5)
+
+    def loss(module):
+        return lambda p, x: jnp.sum(jnp.sin(module.apply(p, x)))
+
+    g_ref = jax.grad(loss(ref), argnums=(0, 1))(p, x)
+    g_ours = jax.jit(jax.grad(loss(ours), argnums=(0, 1)))(p, x)
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4), g_ours, g_ref)
+
+
 @pytest.mark.parametrize("preset", ["cpu", "paper"])
 def test_dqn_matches_lf_param_count(preset):
     spec = envs.make_env("breakout")

@@ -24,6 +24,28 @@ class MLP(nn.Module):
         return nn.Dense(self.num_actions)(x)
 
 
+class PatchConv3x3(nn.Module):
+    """``nn.Conv(features, (3, 3), padding="VALID")`` as one matmul over 3x3 patches.
+
+    Same parameters (names, shapes, initialisation) and the same function as
+    flax's conv, to float rounding (``tests/test_agents.py``). Why: on XLA CPU
+    the MinAtar net's conv and its gradients at batch 32 ran 2.3x slower than
+    this (DQN update 675 vs 1,557 updates/s, one run side by side).
+    """
+
+    features: int
+
+    @nn.compact
+    def __call__(self, x):  # [..., H, W, C] -> [..., H-2, W-2, features]
+        c = x.shape[-1]
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (3, 3, c, self.features))
+        bias = self.param("bias", nn.initializers.zeros_init(), (self.features,))
+        h, w = x.shape[-3] - 2, x.shape[-2] - 2
+        # (i, j, c) order of the concatenated patch = the kernel's row-major order
+        patches = jnp.concatenate([x[..., i : i + h, j : j + w, :] for i in range(3) for j in range(3)], axis=-1)
+        return patches @ kernel.reshape(9 * c, self.features) + bias
+
+
 class MinAtarQNet(nn.Module):
     """Young & Tian (2019): conv 16x3x3 stride 1 (valid), dense 128, linear out."""
 
@@ -33,7 +55,7 @@ class MinAtarQNet(nn.Module):
     @nn.compact
     def __call__(self, x):
         x = x.reshape(x.shape[:-1] + tuple(self.obs_shape))
-        x = nn.relu(nn.Conv(16, (3, 3), strides=1, padding="VALID")(x))
+        x = nn.relu(PatchConv3x3(16, name="Conv_0")(x))
         x = x.reshape(x.shape[:-3] + (-1,))
         x = nn.relu(nn.Dense(128)(x))
         return nn.Dense(self.num_actions)(x)
