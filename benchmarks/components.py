@@ -1,6 +1,6 @@
 """Where an LF update's time goes, side by side with the matched DQN update.
 
-    python -m benchmarks.components [--layers 256,128,128] [--batch 256]
+    python -m benchmarks.components [--agent lf|ad] [--layers 256,128,128] [--batch 256]
 
 Times (compiled, median of repeats, ms; whole updates per update, timed ten
 at a time inside a ``lax.scan`` as in training): one network forward over the batch,
@@ -30,17 +30,19 @@ SCAN = 10  # whole updates are timed SCAN at a time inside a scan, as in trainin
 
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser()
+    ap.add_argument("--agent", default="lf", choices=("lf", "ad"))
     ap.add_argument("--layers", default="256,128,128")
     ap.add_argument("--batch", type=int, default=256)
     ap.add_argument("--repeats", type=int, default=10)
     args = ap.parse_args(argv)
     layers = tuple(int(w) for w in args.layers.split(","))
     spec = envs.make_env("breakout")
-    cfg = make_config(layers=layers, batch_size=args.batch)
+    cfg = make_config(agent=args.agent, layers=layers, batch_size=args.batch)
     agent = make_agent(cfg, spec)
-    loop_agent = make_agent(make_config(layers=layers, batch_size=args.batch, layer_update="loop"), spec)
-    vmap_agent = make_agent(make_config(layers=layers, batch_size=args.batch, layer_update="vmap"), spec)
-    fused_agent = make_agent(make_config(layers=layers, batch_size=args.batch, layer_update="fused"), spec)
+    loop_agent, vmap_agent, fused_agent = (
+        make_agent(make_config(agent=args.agent, layers=layers, batch_size=args.batch, layer_update=lu), spec)
+        for lu in ("loop", "vmap", "fused")
+    )
     dqn = make_agent(make_config(layers=layers, batch_size=args.batch, agent="dqn"), spec)
     ns = lf.net_spec(cfg, spec.obs_dim, spec.num_actions)
     p = agent.init(jax.random.key(0))
@@ -66,7 +68,14 @@ def main(argv=None) -> dict:
         "lf update, layer_update=fused": (updates_in_scan(fused_agent, b, SCAN), (p, fo)),
         "dqn update (matched)": (updates_in_scan(dqn, b, SCAN), (pd, od)),
     }
-    res = dict(layers=list(layers), batch=args.batch, lf_params=agent.num_params, dqn_params=dqn.num_params, ms={})
+    res = dict(
+        agent=args.agent,
+        layers=list(layers),
+        batch=args.batch,
+        lf_params=agent.num_params,
+        dqn_params=dqn.num_params,
+        ms={},
+    )
     for name, (f, fargs) in fns.items():
         per_call = SCAN if " update" in name else 1
         res["ms"][name] = timeit(f, *fargs, repeats=args.repeats, inner=5)[2] * 1e3 / per_call

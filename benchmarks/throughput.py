@@ -54,6 +54,17 @@ def matmul_peak(n=1024, repeats=10):
     return dict(n=n, gflops_best=2 * n**3 / best / 1e9, gflops_median=2 * n**3 / med / 1e9)
 
 
+def memory_bandwidth(mbytes=64, repeats=10):
+    """GB/s of a jitted elementwise pass (read + write) over a float32 array: the
+    roofline of an optimiser step, which reads and writes every parameter."""
+    x = jnp.ones((mbytes * 2**20 // 4,), jnp.float32)
+    f = jax.jit(lambda x: x * 0.5 + 1.0)
+    _, best, med = timeit(f, x, repeats=repeats, inner=5)
+    return dict(
+        mbytes=mbytes, gbytes_per_s_best=2 * x.nbytes / best / 1e9, gbytes_per_s_median=2 * x.nbytes / med / 1e9
+    )
+
+
 def fake_batch(agent, spec, batch, seq_len):
     k = jax.random.split(jax.random.key(1), 6)
     b, s = batch, seq_len
@@ -185,6 +196,21 @@ def bench_train(cfg, repeats=1, chunks=2, donate=True):
     )
 
 
+def bench_acting(cfg, chunks=2):
+    """Env steps per second of the warm-up chunks (acting and replay writes, no updates)."""
+    t = make_trainer(cfg)
+    fns = seed_batched(t)
+    k_init, _ = jax.vmap(split_run_key)(seed_keys(cfg.seed, cfg.num_seeds))
+    state = fns.init(k_init)
+    state, m = fns.warmup_chunk(state, 0)
+    jax.block_until_ready(m)
+    t0 = time.perf_counter()
+    for c in range(chunks):
+        state, m = fns.warmup_chunk(state, 1 + c)
+    jax.block_until_ready(m)
+    return chunks * t.shape.chunk_steps * cfg.num_seeds / (time.perf_counter() - t0)
+
+
 def bench_env_alone(name, num_envs=16, steps=2000):
     spec = envs.make_env(name)
 
@@ -227,7 +253,8 @@ def main(argv=None):
         )
     )
     res["matmul_peak"] = matmul_peak(256 if q else 1024)
-    print("matmul peak", res["matmul_peak"], flush=True)
+    res["memory_bandwidth"] = memory_bandwidth(4 if q else 64)
+    print("matmul peak", res["matmul_peak"], "memory", res["memory_bandwidth"], flush=True)
 
     # 1. update step, LF vs matched DQN
     rows = []
@@ -294,6 +321,17 @@ def main(argv=None):
             )
         )
         print(res["seed_scaling"][-1], flush=True)
+    # acting alone (no updates), the same seeds: how much of the machine one seed leaves
+    n = res["seed_scaling"][-1]["seeds"]
+    acting = dict(base, total_steps=4 * base["learning_starts"], learning_starts=3 * base["learning_starts"])
+    res["seed_scaling_acting"] = dict(
+        seeds=n,
+        vmapped_steps_per_s=bench_acting(make_config(dict(acting, num_seeds=n))),
+        one_seed_steps_per_s=bench_acting(make_config(dict(acting, num_seeds=1))),
+    )
+    sa = res["seed_scaling_acting"]
+    sa["speedup"] = sa["vmapped_steps_per_s"] / sa["one_seed_steps_per_s"]
+    print(sa, flush=True)
 
     # 6. against the anchors (DESIGN 4)
     if not q:
@@ -354,7 +392,9 @@ def render_md(res, json_name):
         f"jax {m['jax']}, {m['date']}. Raw figures: `results/{json_name}`.",
         "",
         f"float32 matmul peak ({res['matmul_peak']['n']}^2, jitted): "
-        f"{res['matmul_peak']['gflops_median']:.1f} GFLOP/s (median).",
+        f"{res['matmul_peak']['gflops_median']:.1f} GFLOP/s (median); memory bandwidth (elementwise pass over "
+        f"{res['memory_bandwidth']['mbytes']} MB, read + write): "
+        f"{res['memory_bandwidth']['gbytes_per_s_median']:.1f} GB/s.",
         "",
         "## Update step (compiled, 20 updates per call, median of repeats)",
         "",
@@ -402,6 +442,13 @@ def render_md(res, json_name):
             f"| {r['seeds']} | {r['vmapped_steps_per_s']:.0f} | {r['sequential_steps_per_s']:.0f} | "
             f"{r['speedup']:.2f}x | {r['vmapped_not_donated_steps_per_s']:.0f} | {r['donation_speedup']:.2f}x |"
         )
+    sa = res["seed_scaling_acting"]
+    lines += [
+        "",
+        f"Acting alone (warm-up chunks: env steps, acting forward, replay writes; no updates): {sa['seeds']} seeds "
+        f"vmapped {sa['vmapped_steps_per_s']:.0f} env steps/s, 1 seed {sa['one_seed_steps_per_s']:.0f}: "
+        f"{sa['speedup']:.2f}x.",
+    ]
     if "sweep_devices" in res:
         sd = res["sweep_devices"]
         lines += [
@@ -430,7 +477,102 @@ def render_md(res, json_name):
             lines.append(
                 f"| {r['label']} | {r['env_steps_per_s']:.1f} | {r['anchor_env_steps_per_s']} | {r['ratio']:.2f}x |"
             )
+    lines += render_targets(res)
     return "\n".join(lines) + "\n"
+
+
+# What limits each missed target, as measured (benchmarks/NOTES.md has the detail).
+LIMITS = {
+    "lf_update": (
+        "The 4/3 floor assumes an LF cell needs no input gradient; but the LF cell's attention "
+        "w = tanh(W_q h + b) is a function of h, so its own backward runs an input gradient through W_q "
+        "(the larger part of a cell's MACs). Counted that way the LF update and the matched DQN update "
+        "have about the same MACs (see update_macs), and LF runs three cells' worth of smaller products, "
+        "slices of the padded stack and three optimiser steps where DQN runs one. At batch 256 the "
+        "fused update is close to DQN; at batch 32 the small-op overhead dominates."
+    ),
+    "mfu": "See the update table: the LF update's many small products (per cell, per action head).",
+    "seeds": (
+        "On 2 cores one seed of the tiny run already keeps the machine busy: acting alone (the env, "
+        "the acting forward, replay writes, no updates) scales by only the factor in the line above, "
+        "and vmapping can remove per-op overhead, not compute. The 4x would need a run whose one-seed "
+        "time is mostly overhead."
+    ),
+    "ad_ref": "",
+    "ad_b32": (
+        "AD's update at batch 32 spends about half its time in the Adam step over its ~1.9M "
+        "parameters, which is memory-bound (see the memory bandwidth above: every step reads and "
+        "writes parameters, gradients and both moments), and acting one env at a time reads every "
+        "parameter per env step (python -m benchmarks.components --agent ad --layers 128,96,96 --batch 32)."
+    ),
+    "dqn_minatar": "",
+}
+
+
+def targets(res) -> list[dict]:
+    """The issue's targets against this run's figures (the best layer_update for LF)."""
+    ratio = res["update_ratio_lf_over_dqn"]
+    out = []
+    for b in sorted({r["batch"] for r in res["update"]}):
+        best = max((v, k) for k, v in ratio.items() if k.startswith("stored_") and k.endswith(f"_batch{b}"))
+        out.append(
+            dict(
+                key="lf_update",
+                target=f"LF update >= 1.2x matched DQN, stored, batch {b}",
+                measured=f"{best[0]:.2f}x ({best[1].split('_')[1]})",
+                met=best[0] >= 1.2,
+            )
+        )
+    big = max(r["batch"] for r in res["update"])
+    mfu = max(
+        (r["mfu"], r["layer_update"])
+        for r in res["update"]
+        if r["agent"] == "lf" and r["context"] == "stored" and r["batch"] == big
+    )
+    out.append(
+        dict(
+            key="mfu",
+            target=f"LF update MFU >= 50% at batch {big}",
+            measured=f"{100 * mfu[0]:.0f}% ({mfu[1]})",
+            met=mfu[0] >= 0.5,
+        )
+    )
+    sc = res["seed_scaling"][-1]
+    out.append(
+        dict(
+            key="seeds",
+            target=f"{sc['seeds']} vmapped seeds >= 4x sequential",
+            measured=f"{sc['speedup']:.2f}x",
+            met=sc["speedup"] >= 4,
+        )
+    )
+    for r in res.get("anchors", []):
+        key, need = {
+            "ad reference settings (batch 512, burn-in 10)": ("ad_ref", 2),
+            "ad reference settings, stored activations": ("ad_ref", 2),
+            "ad reference settings at batch 32": ("ad_b32", 4),
+            "dqn_minatar paper settings": ("dqn_minatar", 2),
+        }[r["label"]]
+        out.append(
+            dict(
+                key=key,
+                target=f"{r['label']} >= {need}x {r['anchor_env_steps_per_s']}",
+                measured=f"{r['env_steps_per_s']:.1f} env steps/s, {r['ratio']:.2f}x",
+                met=r["ratio"] >= need,
+            )
+        )
+    return out
+
+
+def render_targets(res) -> list[str]:
+    rows = targets(res)
+    lines = ["", "## Targets (issue 4)", "", "| target | measured | met |", "|---|---|---|"]
+    lines += [f"| {t['target']} | {t['measured']} | {'yes' if t['met'] else '**no**'} |" for t in rows]
+    missed = [k for k in dict.fromkeys(t["key"] for t in rows if not t["met"]) if LIMITS[k]]
+    if missed:
+        lines += ["", "What limits the missed ones:", ""]
+        lines += [f"- {next(t['target'] for t in rows if t['key'] == k)}: {LIMITS[k]}" for k in missed]
+    return lines
 
 
 if __name__ == "__main__":
