@@ -112,28 +112,45 @@ TINY_RUN = dict(
 )
 
 
-def bench_update(cfg, spec, repeats):
-    agent = make_agent(cfg, spec)
-    params = agent.init(jax.random.key(0))
-    opt = agent.init_opt(params)
-    batch = fake_batch(agent, spec, cfg.batch_size, agent.seq_len)
-    n = 20
-    many = updates_in_scan(agent, batch, n)
-    comp, best, med = timeit(many, params, opt, repeats=repeats)
-    acc = accounting(cfg, spec)
-    return dict(
-        agent=cfg.agent,
-        batch=cfg.batch_size,
-        context=cfg.context,
-        layer_update=cfg.layer_update if cfg.agent != "dqn" else "-",
-        layers=list(cfg.layers),
-        num_params=agent.num_params,
-        updates_per_s=n / med,
-        updates_per_s_best=n / best,
-        compile_s=comp,
-        update_macs=acc.update_macs,
-        model_gflops=2 * acc.update_macs * n / med / 1e9,
-    )
+def bench_updates(cfgs, spec, repeats, n=20):
+    """Update rows for ``cfgs``, timed *interleaved*: each round calls every
+    config's scan of ``n`` updates once, so that a drift of the machine's speed
+    (seen on this VM: the same DQN update ran 139 and 226 updates/s in two runs
+    of this benchmark) moves all rows alike instead of whichever ran then."""
+    items = []
+    for cfg in cfgs:
+        agent = make_agent(cfg, spec)
+        params = agent.init(jax.random.key(0))
+        args = (params, agent.init_opt(params))
+        many = updates_in_scan(agent, fake_batch(agent, spec, cfg.batch_size, agent.seq_len), n)
+        t0 = time.perf_counter()
+        jax.block_until_ready(many(*args))
+        items.append((cfg, agent, many, args, time.perf_counter() - t0, []))
+    for _ in range(repeats):
+        for *_, many, args, _, times in items:
+            t0 = time.perf_counter()
+            jax.block_until_ready(many(*args))
+            times.append(time.perf_counter() - t0)
+    rows = []
+    for cfg, agent, _, _, comp, times in items:
+        med, best = float(np.median(times)), float(np.min(times))
+        acc = accounting(cfg, spec)
+        rows.append(
+            dict(
+                agent=cfg.agent,
+                batch=cfg.batch_size,
+                context=cfg.context,
+                layer_update=cfg.layer_update if cfg.agent != "dqn" else "-",
+                layers=list(cfg.layers),
+                num_params=agent.num_params,
+                updates_per_s=n / med,
+                updates_per_s_best=n / best,
+                compile_s=comp,
+                update_macs=acc.update_macs,
+                model_gflops=2 * acc.update_macs * n / med / 1e9,
+            )
+        )
+    return rows
 
 
 def bench_vmap_vs_loop(layers, spec, repeats, batch=256):
@@ -259,19 +276,21 @@ def main(argv=None):
     # 1. update step, LF vs matched DQN
     rows = []
     for batch in (32,) if q else (32, 256):
-        for agent, context, lu in (
-            ("lf", "stored", "vmap"),
-            ("lf", "stored", "loop"),
-            ("lf", "stored", "fused"),
-            ("lf", "burn_in", "vmap"),
-            ("lf", "burn_in", "loop"),
-            ("lf", "burn_in", "fused"),
-            ("dqn", "stored", "-"),
-        ):
-            lu_cfg = "vmap" if lu == "-" else lu
-            cfg = make_config(agent=agent, layers=lf_layers, batch_size=batch, context=context, layer_update=lu_cfg)
-            rows.append(bench_update(cfg, spec, rep))
-            print(rows[-1], flush=True)
+        cfgs = [
+            make_config(agent=agent, layers=lf_layers, batch_size=batch, context=context, layer_update=lu)
+            for agent, context, lu in (
+                ("lf", "stored", "vmap"),
+                ("lf", "stored", "loop"),
+                ("lf", "stored", "fused"),
+                ("lf", "burn_in", "vmap"),
+                ("lf", "burn_in", "loop"),
+                ("lf", "burn_in", "fused"),
+                ("dqn", "stored", "vmap"),
+            )
+        ]
+        rows += bench_updates(cfgs, spec, 2 * rep)
+        for r in rows[-len(cfgs) :]:
+            print(r, flush=True)
     for r in rows:
         r["mfu"] = r["model_gflops"] / res["matmul_peak"]["gflops_median"]
     res["update"] = rows
@@ -396,14 +415,15 @@ def render_md(res, json_name):
         f"{res['memory_bandwidth']['mbytes']} MB, read + write): "
         f"{res['memory_bandwidth']['gbytes_per_s_median']:.1f} GB/s.",
         "",
-        "## Update step (compiled, 20 updates per call, median of repeats)",
+        "## Update step (compiled, 20 updates per call; median of rounds that call every row once each, interleaved)",
         "",
-        "| agent | context | layer_update | batch | params | updates/s | model GFLOP/s | MFU |",
-        "|---|---|---|---|---|---|---|---|",
+        "| agent | context | layer_update | batch | params | MMACs/update | updates/s | model GFLOP/s | MFU |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for r in res["update"]:
         lines.append(
             f"| {r['agent']} | {r['context']} | {r['layer_update']} | {r['batch']} | {r['num_params']:,} | "
+            f"{r['update_macs'] / 1e6:.0f} | "
             f"{r['updates_per_s']:.1f} | "
             f"{r['model_gflops']:.1f} | {100 * r['mfu']:.0f}% |"
         )
@@ -487,9 +507,8 @@ LIMITS = {
         "The 4/3 floor assumes an LF cell needs no input gradient; but the LF cell's attention "
         "w = tanh(W_q h + b) is a function of h, so its own backward runs an input gradient through W_q "
         "(the larger part of a cell's MACs). Counted that way the LF update and the matched DQN update "
-        "have about the same MACs (see update_macs), and LF runs three cells' worth of smaller products, "
-        "slices of the padded stack and three optimiser steps where DQN runs one. At batch 256 the "
-        "fused update is close to DQN; at batch 32 the small-op overhead dominates."
+        "have about the same MACs (the update table's MMACs column), and LF runs three cells' worth of "
+        "smaller products, slices of the padded stack and three optimiser steps where DQN runs one."
     ),
     "mfu": "See the update table: the LF update's many small products (per cell, per action head).",
     "seeds": (
