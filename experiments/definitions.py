@@ -27,6 +27,8 @@ VARIANTS: dict[str, dict] = {
     "ad-nofwd": dict(agent="ad", forward_connections=False),
     "lf-single": dict(agent="lf", single_cell=True),
     "ad-single": dict(agent="ad", single_cell=True),
+    # the AD reference's context: re-run the network over the 10 steps before each sampled one
+    "ad-burnin": dict(agent="ad", context="burn_in", context_len=10),
 }
 
 
@@ -109,6 +111,13 @@ EXPERIMENTS = {
         CLASSIC_GAMES,
         ("lf", "ad", "dqn"),
         "CartPole, Acrobot, MountainCar x {lf, ad, dqn}",
+    ),
+    "context": Experiment(
+        "context",
+        ("cartpole",),
+        ("ad", "ad-burnin"),
+        "AD with stored activations (lfjax's default) against the reference's burn-in of 10 steps, on CartPole:"
+        " return and env steps/s side by side (the ad run is classic's)",
     ),
 }
 
