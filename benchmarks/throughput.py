@@ -497,6 +497,11 @@ def render_md(res, json_name):
             lines.append(
                 f"| {r['label']} | {r['env_steps_per_s']:.1f} | {r['anchor_env_steps_per_s']} | {r['ratio']:.2f}x |"
             )
+        lines += [
+            "",
+            "The return of stored activations against burn-in (AD, CartPole, 3 seeds): the `context` "
+            "experiment, `experiments/RESULTS.md` (`python -m experiments.run context budget=cpu`).",
+        ]
     lines += render_targets(res)
     return "\n".join(lines) + "\n"
 

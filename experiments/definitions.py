@@ -117,7 +117,9 @@ EXPERIMENTS = {
         ("cartpole",),
         ("ad", "ad-burnin"),
         "AD with stored activations (lfjax's default) against the reference's burn-in of 10 steps, on CartPole:"
-        " return and env steps/s side by side (the ad run is classic's)",
+        " the return side by side. The ad run is classic's, from an earlier sitting that shared the cores with"
+        " other runs, so the wall times are not comparable; the speed of the two is measured side by side in"
+        " benchmarks/RESULTS.md (the anchors)",
     ),
 }
 
