@@ -325,7 +325,7 @@ def main(argv=None):
     # 5. seed scaling: N seeds vmapped vs N one after another
     res["seed_scaling"] = []
     base = TINY_RUN
-    for n in (1, 2) if q else (1, 4, 16):
+    for n in (2,) if q else (1, 4, 16):
         vm = bench_train(make_config(dict(base, num_seeds=n)))
         one = bench_train(make_config(dict(base, num_seeds=1)))
         kept = bench_train(make_config(dict(base, num_seeds=n)), donate=False)

@@ -98,8 +98,8 @@ def test_bad_arguments_are_one_line_errors(capsys):
 # End to end at the tiny budget
 # ---------------------------------------------------------------------------
 
-SUBSETS = {  # every game/variant of classic; a slice of the two MinAtar experiments (CI time)
-    "classic": [],
+SUBSETS = {  # slices of the experiments (CI time; every env and agent has its own smoke test elsewhere)
+    "classic": ["games=cartpole"],
     "minatar": ["games=breakout", "agents=lf,dqn_minatar"],
     "ablations": ["games=asterix", "agents=lf-nofwd,ad-single"],
 }
@@ -119,8 +119,8 @@ def test_tiny_experiment_writes_csvs_figure_and_table(tiny_root, name):
     specs = runs_of(
         name,
         "tiny",
-        args.get("games", "").split(",") if args else None,
-        args.get("agents", "").split(",") if args else None,
+        args["games"].split(",") if "games" in args else None,
+        args["agents"].split(",") if "agents" in args else None,
     )
     md = (tiny_root / "RESULTS.md").read_text()
     assert f"## {name}, budget `tiny`" in md
@@ -141,8 +141,8 @@ def test_tiny_experiment_writes_csvs_figure_and_table(tiny_root, name):
 
 def test_finished_runs_are_skipped(tiny_root, capsys):
     before = {p: p.stat().st_mtime_ns for p in tiny_root.glob("runs/tiny/*/summary.json")}
-    assert exprun.main(["classic", "budget=tiny", f"root={tiny_root}", "progress=false"]) == 0
-    assert capsys.readouterr().out.count("done, skipped") == 9
+    assert exprun.main(["classic", "budget=tiny", f"root={tiny_root}", "progress=false", "games=cartpole"]) == 0
+    assert capsys.readouterr().out.count("done, skipped") == 3
     assert {p: p.stat().st_mtime_ns for p in tiny_root.glob("runs/tiny/*/summary.json")} == before
 
 
