@@ -102,7 +102,7 @@ class Buffer(NamedTuple):
         # replay write that precedes it into the gather, computing the write
         # twice, and then copies the whole written leaf to keep both versions,
         # twice per block: with the MinAtar DQN (one update per env step) that was
-        # the 40 MB obs leaf, 2.1 ms of a 4 ms step (benchmarks/NOTES.md).
+        # the 40 MB obs leaf, and a step took 4.0 ms instead of 0.96 (benchmarks/NOTES.md).
         def nothing(data):
             return jax.tree.map(jnp.zeros_like, jax.eval_shape(gather, data))
 
