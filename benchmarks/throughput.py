@@ -170,12 +170,8 @@ def bench_vmap_vs_loop(layers, spec, repeats, batch=256):
     return res
 
 
-def bench_train(cfg, repeats=1, chunks=2, donate=True):
-    """Env steps per second of the harness's train chunks (after warm-up and compile).
-
-    ``donate=False``: the chunks keep their input state (a second replay per call),
-    as lfjax's driver did before it donated; for the side-by-side row.
-    """
+def _seed_batched_run(cfg, donate=True):
+    """(trainer, its seed-batched chunk functions, the initial state of ``cfg.num_seeds`` seeds)."""
     t = make_trainer(cfg)
     fns = seed_batched(t)
     if not donate:
@@ -184,7 +180,16 @@ def bench_train(cfg, repeats=1, chunks=2, donate=True):
             train_chunk=jax.jit(jax.vmap(t.train_chunk, in_axes=(0, None))),
         )
     k_init, _ = jax.vmap(split_run_key)(seed_keys(cfg.seed, cfg.num_seeds))
-    state = fns.init(k_init)
+    return t, fns, fns.init(k_init)
+
+
+def bench_train(cfg, repeats=1, chunks=2, donate=True):
+    """Env steps per second of the harness's train chunks (after warm-up and compile).
+
+    ``donate=False``: the chunks keep their input state (a second replay per call),
+    as lfjax's driver did before it donated; for the side-by-side row.
+    """
+    t, fns, state = _seed_batched_run(cfg, donate)
     warm, train = fns.warmup_chunk, fns.train_chunk
     for c in range(t.shape.warmup_chunks):
         state, _ = warm(state, c)
@@ -215,10 +220,7 @@ def bench_train(cfg, repeats=1, chunks=2, donate=True):
 
 def bench_acting(cfg, chunks=2):
     """Env steps per second of the warm-up chunks (acting and replay writes, no updates)."""
-    t = make_trainer(cfg)
-    fns = seed_batched(t)
-    k_init, _ = jax.vmap(split_run_key)(seed_keys(cfg.seed, cfg.num_seeds))
-    state = fns.init(k_init)
+    t, fns, state = _seed_batched_run(cfg)
     state, m = fns.warmup_chunk(state, 0)
     jax.block_until_ready(m)
     t0 = time.perf_counter()
@@ -522,30 +524,30 @@ LIMITS = {
         "and vmapping can remove per-op overhead, not compute. The 4x would need a run whose one-seed "
         "time is mostly overhead."
     ),
-    "ad_ref": "",
     "ad_b32": (
         "AD's update at batch 32 spends about half its time in the Adam step over its ~1.9M "
         "parameters, which is memory-bound (see the memory bandwidth above: every step reads and "
         "writes parameters, gradients and both moments), and acting one env at a time reads every "
         "parameter per env step (python -m benchmarks.components --agent ad --layers 128,96,96 --batch 32)."
     ),
-    "dqn_minatar": "",
 }
 
 
 def targets(res) -> list[dict]:
     """The issue's targets against this run's figures (the best layer_update for LF)."""
-    ratio = res["update_ratio_lf_over_dqn"]
     out = []
+
+    def add(key, target, measured, met):
+        out.append(dict(key=key, target=target, measured=measured, met=met))
+
+    ratio = res["update_ratio_lf_over_dqn"]
     for b in sorted({r["batch"] for r in res["update"]}):
         best = max((v, k) for k, v in ratio.items() if k.startswith("stored_") and k.endswith(f"_batch{b}"))
-        out.append(
-            dict(
-                key="lf_update",
-                target=f"LF update >= 1.2x matched DQN, stored, batch {b}",
-                measured=f"{best[0]:.2f}x ({best[1].split('_')[1]})",
-                met=best[0] >= 1.2,
-            )
+        add(
+            "lf_update",
+            f"LF update >= 1.2x matched DQN, stored, batch {b}",
+            f"{best[0]:.2f}x ({best[1].split('_')[1]})",
+            best[0] >= 1.2,
         )
     big = max(r["batch"] for r in res["update"])
     mfu = max(
@@ -553,23 +555,9 @@ def targets(res) -> list[dict]:
         for r in res["update"]
         if r["agent"] == "lf" and r["context"] == "stored" and r["batch"] == big
     )
-    out.append(
-        dict(
-            key="mfu",
-            target=f"LF update MFU >= 50% at batch {big}",
-            measured=f"{100 * mfu[0]:.0f}% ({mfu[1]})",
-            met=mfu[0] >= 0.5,
-        )
-    )
+    add("mfu", f"LF update MFU >= 50% at batch {big}", f"{100 * mfu[0]:.0f}% ({mfu[1]})", mfu[0] >= 0.5)
     sc = res["seed_scaling"][-1]
-    out.append(
-        dict(
-            key="seeds",
-            target=f"{sc['seeds']} vmapped seeds >= 4x sequential",
-            measured=f"{sc['speedup']:.2f}x",
-            met=sc["speedup"] >= 4,
-        )
-    )
+    add("seeds", f"{sc['seeds']} vmapped seeds >= 4x sequential", f"{sc['speedup']:.2f}x", sc["speedup"] >= 4)
     for r in res.get("anchors", []):
         key, need = {
             "ad reference settings (batch 512, burn-in 10)": ("ad_ref", 2),
@@ -577,13 +565,11 @@ def targets(res) -> list[dict]:
             "ad reference settings at batch 32": ("ad_b32", 4),
             "dqn_minatar paper settings": ("dqn_minatar", 2),
         }[r["label"]]
-        out.append(
-            dict(
-                key=key,
-                target=f"{r['label']} >= {need}x {r['anchor_env_steps_per_s']}",
-                measured=f"{r['env_steps_per_s']:.1f} env steps/s, {r['ratio']:.2f}x",
-                met=r["ratio"] >= need,
-            )
+        add(
+            key,
+            f"{r['label']} >= {need}x {r['anchor_env_steps_per_s']}",
+            f"{r['env_steps_per_s']:.1f} env steps/s, {r['ratio']:.2f}x",
+            r["ratio"] >= need,
         )
     return out
 
@@ -592,10 +578,13 @@ def render_targets(res) -> list[str]:
     rows = targets(res)
     lines = ["", "## Targets (issue 4)", "", "| target | measured | met |", "|---|---|---|"]
     lines += [f"| {t['target']} | {t['measured']} | {'yes' if t['met'] else '**no**'} |" for t in rows]
-    missed = [k for k in dict.fromkeys(t["key"] for t in rows if not t["met"]) if LIMITS[k]]
+    missed = list(dict.fromkeys(t["key"] for t in rows if not t["met"]))
     if missed:
         lines += ["", "What limits the missed ones:", ""]
-        lines += [f"- {next(t['target'] for t in rows if t['key'] == k)}: {LIMITS[k]}" for k in missed]
+        lines += [
+            f"- {next(t['target'] for t in rows if t['key'] == k)}: {LIMITS.get(k, 'not profiled yet.')}"
+            for k in missed
+        ]
     return lines
 
 

@@ -3,6 +3,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from lfjax import replay
 
@@ -29,10 +30,12 @@ def _fill(buf: replay.Buffer, steps: int) -> replay.BufferState:
     return state
 
 
-def test_sample_windows_are_consecutive_steps_of_one_env_and_skip_overwritten_data():
+@pytest.mark.parametrize("jit", [False, True])
+def test_sample_windows_are_consecutive_steps_of_one_env_and_skip_overwritten_data(jit):
     buf = replay.Buffer(capacity=5, num_envs=3, batch_size=256, seq_len=3)
     t = 12  # wrapped: slots hold steps 7..11
-    s = buf.sample(_fill(buf, t), jax.random.key(0), jnp.int32(t))
+    sample = jax.jit(buf.sample) if jit else buf.sample
+    s = sample(_fill(buf, t), jax.random.key(0), jnp.int32(t))
     step, env = np.asarray(s.action) // 100, np.asarray(s.action) % 100  # [B, S]
     assert step.shape == (256, 3)
     np.testing.assert_array_equal(np.diff(step, axis=1), 1)  # consecutive in time
