@@ -115,6 +115,7 @@ class ClassifyConfig:
     out: str = ""  # empty: runs/classify-<data>-<model>-<time>/
     overwrite: bool = False
     progress: bool = True
+    save_params: bool = True  # params.msgpack (seeds on the leading axis)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -558,8 +559,9 @@ def run(cfg: ClassifyConfig, out: Path, data: Dataset | None = None) -> dict:
     bar.close()
     train_seconds = time.time() - t_train
     examples = cfg.epochs * clf.steps_per_epoch * min(cfg.batch_size, n_train) * cfg.num_seeds
-    host_params = jax.tree.map(np.asarray, state.params)
-    (out / "params.msgpack").write_bytes(serialization.to_bytes(host_params))
+    if cfg.save_params:
+        host_params = jax.tree.map(np.asarray, state.params)
+        (out / "params.msgpack").write_bytes(serialization.to_bytes(host_params))
     summary = dict(
         data=cfg.data,
         model=cfg.model,
