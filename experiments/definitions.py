@@ -32,16 +32,6 @@ VARIANTS: dict[str, dict] = {
 }
 
 
-# LF on classic control: LayerNorm in every cell (AD's switch), per-cell
-# gradient clipping at 1.0 and the Huber loss. With the cpu preset as is, LF
-# diverged on all three tasks, and with clipping + Huber alone again on
-# CartPole (results/runs/cpu-diverged/): losses jump from ~1 to 1e9 within one
-# log interval, which points at the forward-in-time loop (cell l reads cell
-# l+1's unnormalised relu output from t-1) blowing up over long episodes
-# rather than at the gradients. AD (layer norm) and DQN did not diverge.
-CLASSIC_LF = dict(layer_norm=True, max_grad_norm=1.0, loss="huber")
-
-
 @dataclass(frozen=True)
 class Budget:
     """How long each run is. ``steps`` may differ by experiment (classic is cheaper to learn)."""
@@ -53,12 +43,27 @@ class Budget:
     classic_steps: int
     extra: tuple[tuple[str, object], ...] = ()  # further overrides (the tiny budget's small sizes)
     checkpoints: int = 5  # full-state checkpoints per run (resume after a crash loses < 1/5)
+    per_game_steps: tuple[tuple[str, int], ...] = ()  # a task whose budget differs from its family's
+
+    def steps_for(self, game: str) -> int:
+        own = dict(self.per_game_steps)
+        if game in own:
+            return own[game]
+        return self.classic_steps if game in CLASSIC_GAMES else self.minatar_steps
 
 
 BUDGETS = {
     # What fits the 2-core machine: 3 seeds vmapped in one jit, 1M env steps per
     # MinAtar run (~1 h per (game, agent) for lf, see RESULTS.md for measured walls).
-    "cpu": Budget("cpu", preset="cpu", num_seeds=3, minatar_steps=1_000_000, classic_steps=200_000),
+    # MountainCar at 400k: the paper's curve is still at ~-160 at 200k (the fidelity issue's budget).
+    "cpu": Budget(
+        "cpu",
+        preset="cpu",
+        num_seeds=3,
+        minatar_steps=1_000_000,
+        classic_steps=200_000,
+        per_game_steps=(("mountain_car", 400_000),),
+    ),
     # The paper's protocol, for a GPU: 5M steps (MinAtar), 1M (classic), 10 seeds.
     "paper": Budget("paper", preset="paper", num_seeds=10, minatar_steps=5_000_000, classic_steps=1_000_000),
     # A smoke size for tests: every code path, nothing learnt.
@@ -158,14 +163,12 @@ def run_overrides(spec: RunSpec) -> dict:
     b = BUDGETS[spec.budget]
     over = dict(VARIANTS[spec.variant])
     single = over.pop("single_cell", False)
-    steps = b.classic_steps if spec.game in CLASSIC_GAMES else b.minatar_steps
+    steps = b.steps_for(spec.game)
     over.update(env=spec.game, preset=b.preset, total_steps=steps, num_seeds=b.num_seeds, progress=False)
     over.update(dict(b.extra))
     if over["agent"] == "dqn_minatar":  # its own net and one env: the tiny sizes do not apply
         for k in ("layers", "dqn_layers", "num_envs"):
             over.pop(k, None)
-    if spec.game in CLASSIC_GAMES and over["agent"] == "lf":
-        over.update(CLASSIC_LF)
     if single:
         base = make_config({k: v for k, v in over.items()})
         over["layers"] = (base.layers[0],)

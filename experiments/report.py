@@ -21,13 +21,32 @@ from experiments.definitions import BUDGETS, EXPERIMENTS, MINATAR_GAMES, runs_of
 
 DEFAULT_ROOT = Path(__file__).resolve().parent / "results"
 PROTOCOL = (
-    "MinAtar protocol (sticky actions 0.1, no episode cap; Freeway's 2500-step clock; gym's limits for classic "
-    "control). Final return per seed: the mean of `eval_episodes` (64) evaluation episodes after training, "
-    "epsilon 0.05, acting "
-    "policy of the agent (for lf/ad the mean of the cells' Q-values under the cpu preset); across seeds: mean "
-    "+- standard error, and IQM with a 95% percentile-bootstrap interval (2000 resamples). Learning curves: "
-    "training-episode returns (epsilon-greedy) per log interval, mean +- SE across seeds."
+    "protocol v2. MinAtar protocol (sticky actions 0.1, no episode cap; Freeway's 2500-step clock; gym's limits for "
+    "classic control). Epsilon anneals linearly over `eps_fraction x total_steps` env steps starting at the first "
+    "update (the AD reference's schedule). Two metrics per seed: **train**, the paper's: the mean return of the "
+    "training episodes completed in the last 5% of env steps (epsilon at its floor), compared with the paper's "
+    "curves read at the same step count (`experiments/paper.py`); **eval**, the reference's `evaluate_policy`: the "
+    "mean of `eval_episodes` (64) episodes after training at epsilon 0.05, acting policy of the agent (for lf/ad "
+    "the mean of the cells' Q-values under the cpu preset). Across seeds: mean +- standard error, and IQM with a "
+    "95% percentile-bootstrap interval (2000 resamples). Learning curves: training-episode returns per log "
+    "interval, mean +- SE across seeds; the paper's AD at the budget's step count is marked. The runs before "
+    "this protocol (epsilon annealed from step 0, eval only) are kept in `results/v1/` with their own RESULTS."
 )
+
+
+def train_return(rec: RunRecord) -> list[float]:
+    """Per seed, the paper's metric: from summary.json, or from metrics.csv for runs that predate it."""
+    if rec.summary and "train_return" in rec.summary:
+        return list(rec.summary["train_return"])
+    from lfjax.train import tail_return
+
+    n = int(rec.config["num_seeds"])
+    steps, curves = learning_curves(rec.rows, n)
+    eps = np.zeros((n, len(steps)))
+    col = {int(st): i for i, st in enumerate(steps)}
+    for r in rec.rows:
+        eps[int(r["seed"]), col[int(r["env_steps"])]] = float(r["episodes"])
+    return [float(x) for x in tail_return(eps, curves)]
 
 
 @dataclass
@@ -107,12 +126,15 @@ def plot_curves(runs: dict, games, variants, path: Path, title: str) -> bool:
             label = v + ("" if rec.done else " (diverged)" if rec.diverged else " (running)")
             ax.plot(steps, mean, color=colors[v], label=label, lw=1.4)
             ax.fill_between(steps, mean - se, mean + se, color=colors[v], alpha=0.2, lw=0)
-            if rec.done:  # the final greedy evaluation, mean +- SE over seeds
+            if rec.done:  # the eps 0.05 evaluation after training, mean +- SE over seeds
                 a = aggregate(rec.summary["final_return"])
                 ax.errorbar([steps[-1]], [a.mean], yerr=[0 if np.isnan(a.se) else a.se], fmt="o", color=colors[v], ms=4)
-        ref = paper.paper_ad(g)
+        at = max((int(r.config["total_steps"]) for r in (runs.get((g, v)) for v in variants) if r), default=0)
+        ref = paper.reference(g, at)
         if ref is not None:
-            ax.axhline(ref, color="gray", ls=":", lw=1, label="paper AD")
+            for val, mk, lab in ((ref.ad, "*", "paper AD"), (ref.dqn, "x", "paper DQN")):
+                if val is not None:
+                    ax.plot([at], [val], mk, color="black", ms=8, label=f"{lab} at {at // 1000:,}k")
         ax.set_title(_title(g))
         ax.set_xlabel("env steps")
         ax.grid(alpha=0.3)
@@ -166,14 +188,15 @@ def _fmt(x: float, digits: int = 1) -> str:
 
 
 def _cell(rec: RunRecord | None) -> str:
+    """``train / eval``, each mean ± SE over seeds."""
     if rec is None:
         return "missing"
     if rec.diverged:
         return "diverged"
     if not rec.done:
         return f"running ({rec.steps_done:,}/{rec.config['total_steps']:,} steps)"
-    a = aggregate(rec.summary["final_return"])
-    return f"{_fmt(a.mean)} ± {_fmt(a.se)}"
+    t, e = aggregate(train_return(rec)), aggregate(rec.summary["final_return"])
+    return f"{_fmt(t.mean)} ± {_fmt(t.se)} / {_fmt(e.mean)} ± {_fmt(e.se)}"
 
 
 def _minutes(s: float) -> str:
@@ -189,23 +212,23 @@ def experiment_section(root: Path, name: str, budget: str, figures: list[str]) -
     lines = [f"## {name}, budget `{budget}`", "", exp.description + ".", ""]
     lines += [f"![{name} {budget}]({f})" for f in figures] + ([""] if figures else [])
     is_minatar = all(g in MINATAR_GAMES for g in exp.games)
-    head = ["game"] + list(exp.variants) + (["paper AD", "paper DQN", "MinAtar DQN"] if is_minatar else ["paper AD"])
+    head = ["game", "steps"] + list(exp.variants) + ["paper AD", "paper DQN"] + (["MinAtar DQN"] if is_minatar else [])
     lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for g in exp.games:
-        row = [_title(g)] + [_cell(runs[(g, v)]) for v in exp.variants]
-        if is_minatar:
-            row += [f"~{x:g}" for x in paper.MINATAR[g]]
-        else:
-            row += [f"~{paper.CLASSIC[g]:g}"]
+        steps = b.steps_for(g)
+        ref = paper.reference(g, steps)
+        row = [_title(g), f"{steps // 1000:,}k"] + [_cell(runs[(g, v)]) for v in exp.variants]
+        vals = (ref.ad, ref.dqn) + ((ref.minatar_dqn,) if is_minatar else ()) if ref else (None,) * (len(head) - 2)
+        row += [f"~{x:g}" if x is not None else "-" for x in vals[: len(head) - len(row)]]
         lines.append("| " + " | ".join(row) + " |")
-    steps = b.minatar_steps if is_minatar else b.classic_steps
     lines += [
         "",
-        f"Ours: final return, mean ± SE over seeds, at budget `{budget}` ({steps:,} env steps, {b.num_seeds} seeds,"
-        f" preset `{b.preset}`); the paper's: 5M steps (MinAtar) / 1M (classic), 10 seeds.",
+        f"Ours: **train / eval** (see Protocol), mean ± SE over {b.num_seeds} seeds, budget `{budget}` (preset "
+        f"`{b.preset}`). The paper's columns: its curves (training returns) read at the same step count.",
         "",
-        "| run | seeds | env steps | mean ± SE | IQM [95% CI] | per seed | wall (all sittings) | env steps/s |",
-        "|---|---|---|---|---|---|---|---|",
+        "| run | seeds | env steps | train: mean ± SE | train IQM [95% CI] | train per seed | eval: mean ± SE "
+        "| eval per seed | greedy | target (train) | wall (all sittings) | env steps/s |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     missing = []
     for (g, v), rec in runs.items():
@@ -213,20 +236,17 @@ def experiment_section(root: Path, name: str, budget: str, figures: list[str]) -
             missing.append((g, v, rec))
             continue
         s = rec.summary
-        a = aggregate(s["final_return"])
+        tr = train_return(rec)
+        a, t = aggregate(s["final_return"]), aggregate(tr)
+        goal = paper.target(g, int(s["total_steps"]), rec.config["agent"])
+        met = "-" if goal is None else f"{goal:g}: " + ("met" if t.mean >= goal else f"missed by {goal - t.mean:.1f}")
+        greedy = _fmt(float(np.mean(s["greedy_return"]))) if s.get("greedy_return") else "-"
         lines.append(
-            f"| {g}-{v} | {a.n} | {s['total_steps']:,} | {_fmt(a.mean)} ± {_fmt(a.se)} | "
-            f"{_fmt(a.iqm)} [{_fmt(a.iqm_lo)}, {_fmt(a.iqm_hi)}] | {', '.join(_fmt(x) for x in s['final_return'])} | "
+            f"| {g}-{v} | {a.n} | {s['total_steps']:,} | {_fmt(t.mean)} ± {_fmt(t.se)} | "
+            f"{_fmt(t.iqm)} [{_fmt(t.iqm_lo)}, {_fmt(t.iqm_hi)}] | {', '.join(_fmt(x) for x in tr)} | "
+            f"{_fmt(a.mean)} ± {_fmt(a.se)} | {', '.join(_fmt(x) for x in s['final_return'])} | {greedy} | {met} | "
             f"{_minutes(rec.wall_seconds)} | {s['total_steps'] * a.n / max(rec.wall_seconds, 1e-9):.0f} |"
         )
-    if name == "classic":
-        from experiments.definitions import CLASSIC_LF
-
-        lines += [
-            "",
-            f"LF on classic control runs with {CLASSIC_LF} (`definitions.CLASSIC_LF`): with the preset as is it "
-            "diverged on all three tasks; the diverged runs are kept in `results/runs/cpu-diverged/`.",
-        ]
     if missing:
         rates = {}  # variant -> env steps per second (all seeds, all sittings) of a finished run
         for (_, v), rec in runs.items():
@@ -246,6 +266,7 @@ def experiment_section(root: Path, name: str, budget: str, figures: list[str]) -
                 state = rec.diverged
             else:
                 state = f"partial, {rec.steps_done:,} of {total:,} steps"
+            steps = b.steps_for(g)
             left = 1 - (rec.steps_done / steps if rec and not rec.diverged else 0)
             eta = ""
             if v in rates:

@@ -19,6 +19,9 @@ import types
 import typing
 from dataclasses import dataclass, field
 
+from lfjax.env_names import env_family, resolve_env_name
+from lfjax.errors import ConfigError
+
 AGENTS = ("lf", "ad", "dqn", "dqn_minatar")
 PRESETS = ("cpu", "paper")
 CHOICES = {
@@ -33,8 +36,7 @@ CHOICES = {
 }
 
 
-class ConfigError(ValueError):
-    """A bad setting. The message is one line, meant to be shown as is."""
+__all__ = ["Config", "ConfigError", "make_config", "parse_overrides", "run_shape", "preset_overrides"]
 
 
 @dataclass(frozen=True)
@@ -227,6 +229,25 @@ PRESET_OVERRIDES: dict[tuple[str, str], dict] = {
 }
 
 
+# The cpu preset for classic control (CartPole, Acrobot, MountainCar): one set
+# of values for the family, picked by env and overridden by any key given.
+# Filled in below from the committed sweep (experiments/PRESETS.md).
+_CPU_CLASSIC: dict[str, dict] = {
+    "lf": {},
+    "ad": {},
+    "dqn": {},
+    "dqn_minatar": {},
+}
+
+
+def preset_overrides(agent: str, preset: str, family: str) -> dict:
+    """The preset's values for this agent and task family (``minatar`` or ``classic``)."""
+    base = dict(PRESET_OVERRIDES.get((agent, preset), {}))
+    if preset == "cpu" and family == "classic":
+        base.update(_CPU_CLASSIC[agent])
+    return base
+
+
 # ---------------------------------------------------------------------------
 # Parsing and validation
 # ---------------------------------------------------------------------------
@@ -359,9 +380,12 @@ def make_config(overrides: dict | None = None, **kwargs) -> Config:
     preset = user.get("preset", Config.preset)
     _check_choice("agent", agent)
     _check_choice("preset", preset)
+    env = user.get("env", Config.env)
+    if not isinstance(env, str):
+        raise ConfigError(f"env={env!r}: expected a name, e.g. env=breakout")
     values: dict = {}
     values.update(AGENT_DEFAULTS[agent])
-    values.update(PRESET_OVERRIDES.get((agent, preset), {}))
+    values.update(preset_overrides(agent, preset, env_family(env)))
     values.update(user)
     if "learning_starts" not in user:
         # A preset's replay warm-up is sized for its own budget; a short run
@@ -388,11 +412,9 @@ def _check(cond: bool, msg: str) -> None:
 
 def validate(cfg: Config) -> None:
     """Every check that can be made before tracing; raises :class:`ConfigError`."""
-    from lfjax import envs  # late: envs imports gymnax
-
     for key in CHOICES:
         _check_choice(key, getattr(cfg, key))
-    envs.resolve_env_name(cfg.env)  # raises ConfigError on unknown env
+    resolve_env_name(cfg.env)  # raises ConfigError on unknown env
     for key in (
         "total_steps",
         "num_seeds",

@@ -16,19 +16,10 @@ import jax
 import jax.numpy as jnp
 from gymnax.wrappers import FlattenObservationWrapper, StickyActionWrapper
 
-from lfjax.config import ConfigError
+from lfjax.env_names import GYMNAX_IDS, SHORT_NAMES, resolve_env_name
 
-SHORT_NAMES = {
-    "breakout": "Breakout-MinAtar",
-    "asterix": "Asterix-MinAtar",
-    "freeway": "Freeway-MinAtar",
-    "space_invaders": "SpaceInvaders-MinAtar",
-    "seaquest": "Seaquest-MinAtar",
-    "cartpole": "CartPole-v1",
-    "acrobot": "Acrobot-v1",
-    "mountain_car": "MountainCar-v0",
-}
-_GYMNAX_IDS = {v: v for v in SHORT_NAMES.values()}
+__all__ = ["GYMNAX_IDS", "SHORT_NAMES", "EnvSpec", "make_env", "resolve_env_name", "reset", "step"]
+
 # MinAtar has no episode cap; int32 time counters make this "never".
 _NO_CAP = 2**31 - 1
 _FREEWAY_CLOCK = 2500
@@ -45,17 +36,6 @@ class EnvSpec(NamedTuple):
     num_actions: int
     minatar: bool
     obs_dtype: Any  # what the replay stores observations as
-
-
-def resolve_env_name(name: str) -> str:
-    if name in SHORT_NAMES:
-        return SHORT_NAMES[name]
-    if name in _GYMNAX_IDS:
-        return name
-    raise ConfigError(
-        f"env={name!r} is not accepted; choose one of: {', '.join(SHORT_NAMES)} "
-        f"(or a gymnax id: {', '.join(_GYMNAX_IDS)})"
-    )
 
 
 def make_env(name: str, sticky_prob: float = 0.1, max_episode_steps: int = 0) -> EnvSpec:

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 # summary fields that are per run, concatenated in process (= run) order
-_PER_RUN = ("runs", "final_return")
+_PER_RUN = ("runs", "final_return", "train_return", "greedy_return")
 
 
 def shard_dirs(out: Path) -> list[Path]:
@@ -32,7 +32,7 @@ def missing_shards(out: Path, num_processes: int) -> list[int]:
 def merge(out: Path) -> dict:
     from flax import serialization
 
-    from lfjax.run import _atomic_write_bytes, atomic_write_text, summarize_grid
+    from lfjax.run import _atomic_write_bytes, _mean, atomic_write_text, summarize_grid
 
     out = Path(out)
     shards = shard_dirs(out)
@@ -62,8 +62,10 @@ def merge(out: Path) -> dict:
     summary["eval_return_per_head"] = {
         h: [x for p in parts for x in p["eval_return_per_head"][h]] for h in parts[0]["eval_return_per_head"]
     }
-    summary["final_return_mean"] = float(np.mean(summary["final_return"]))
-    summary["eval_capped_episodes"] = sum(p["eval_capped_episodes"] for p in parts)
+    for k in ("final_return", "train_return", "greedy_return"):
+        summary[f"{k}_mean"] = _mean(summary[k])
+    for k in ("eval_capped_episodes", "greedy_capped_episodes"):
+        summary[k] = sum(p[k] for p in parts)
     summary["steps_per_second"] = sum(p["steps_per_second"] for p in parts)
     for k in ("wall_seconds", "train_seconds", "eval_seconds"):
         summary[k] = max(p[k] for p in parts)
@@ -72,7 +74,7 @@ def merge(out: Path) -> dict:
         from lfjax.hyper import sweep_points
 
         points = sweep_points(make_config(json.loads((out / "config.json").read_text())))
-        summary["sweep"] = summarize_grid(points, summary["runs"], summary["final_return"])
+        summary["sweep"] = summarize_grid(points, summary["runs"], summary["final_return"], summary["train_return"])
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=2))
     # parameters: runs on the leading axis, concatenated
     trees = [serialization.msgpack_restore((d / "checkpoint" / "params.msgpack").read_bytes()) for d in shards]

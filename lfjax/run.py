@@ -89,6 +89,7 @@ class MetricsWriter:
         self.cols = label_cols + ["env_steps", "episodes", "return_mean", "length_mean", "epsilon"]
         self.cols += [f"loss_cell{i}" for i in range(num_cells)]
         self.cols += [f"q_mean_cell{i}" for i in range(num_cells)]
+        self.cols += [f"h_norm_cell{i}" for i in range(num_cells)]
         if keep_rows is None:
             self.f = open(path, "w", newline="")
             self.w = csv.writer(self.f)
@@ -107,11 +108,37 @@ class MetricsWriter:
             row = [label[c] for c in self.label_cols] + [int(m["env_steps"][i]), int(m["episodes"][i])]
             row += [float(m[k][i]) for k in ("return_mean", "length_mean", "epsilon")]
             row += [float(x) for x in m["loss"][i]] + [float(x) for x in m["q_mean"][i]]
+            row += [float(x) for x in m["h_norm"][i]]
             self.w.writerow(row)
         self.f.flush()
 
     def close(self) -> None:
         self.f.close()
+
+
+def read_metrics(path: Path, num_runs: int) -> dict[str, np.ndarray]:
+    """``metrics.csv`` back as ``{column: [runs, chunks]}`` (rows are chunk-major, runs in order)."""
+    with open(path, newline="") as f:
+        rows = list(csv.reader(f))
+    header, body = rows[0], rows[1:]
+    if num_runs < 1 or len(body) % num_runs:
+        raise ValueError(f"{path}: {len(body)} rows is not a whole number of chunks of {num_runs} runs")
+    cols = {}
+    for j, name in enumerate(header):
+        try:
+            a = np.array([float(r[j]) for r in body], np.float64)
+        except ValueError:
+            continue  # a label column that is not numeric
+        cols[name] = a.reshape(-1, num_runs).T
+    return cols
+
+
+def train_returns(path: Path, num_runs: int) -> list[float]:
+    """Per run: the paper's metric (:func:`lfjax.train.tail_return`) from ``metrics.csv``."""
+    from lfjax.train import tail_return
+
+    m = read_metrics(path, num_runs)
+    return [float(x) for x in tail_return(m["episodes"], m["return_mean"])]
 
 
 def save_params(out: Path, params, cfg: Config, trainer, labels: list[dict]) -> None:
@@ -299,12 +326,27 @@ def label_columns(cfg: Config) -> list[str]:
     return (["point"] + [n for n, _ in cfg.sweep] + ["seed"]) if cfg.sweep else ["seed"]
 
 
-def summarize_grid(points: list[dict], labels: list[dict], final: list[float]) -> list[dict]:
-    """Per grid point: its values and the final return of each of its seeds."""
+def _mean(xs) -> float:
+    xs = [x for x in xs if np.isfinite(x)]
+    return float(np.mean(xs)) if xs else float("nan")
+
+
+def summarize_grid(points: list[dict], labels: list[dict], final: list[float], train: list[float]) -> list[dict]:
+    """Per grid point: its values, and the final (eval) and training return of each of its seeds."""
     out = []
     for p, values in enumerate(points):
-        rets = [r for lab, r in zip(labels, final, strict=True) if lab.get("point", 0) == p]
-        out.append(dict(point=p, **values, final_return=rets, final_return_mean=float(np.mean(rets))))
+        mine = [i for i, lab in enumerate(labels) if lab.get("point", 0) == p]
+        rets, trs = [final[i] for i in mine], [train[i] for i in mine]
+        out.append(
+            dict(
+                point=p,
+                **values,
+                final_return=rets,
+                final_return_mean=_mean(rets),
+                train_return=trs,
+                train_return_mean=_mean(trs),
+            )
+        )
     return out
 
 
@@ -438,6 +480,8 @@ def run(cfg: Config, out: Path, resume: bool = False) -> dict:
     returns = np.asarray(ev.returns)[:n_mine]  # [R, P, episodes]
     eval_seconds = time.time() - t_eval
     per_head = {name: [float(x) for x in returns[:, p].mean(-1)] for p, name in enumerate(trainer.head_names)}
+    greedy = [float(x) for x in np.asarray(ev.greedy_returns)[:n_mine].mean(-1)]
+    train_ret = train_returns(pdir / "metrics.csv", n_mine) if n_mine else []
     summary = dict(
         env=cfg.env,
         agent=cfg.agent,
@@ -447,11 +491,22 @@ def run(cfg: Config, out: Path, resume: bool = False) -> dict:
         seed=cfg.seed,
         num_runs=grid.num_runs,
         runs=labels,
+        # the paper's metric: training episodes completed in the last 5% of steps
+        train_return=train_ret,
+        train_return_mean=_mean(train_ret),
+        # the reference's evaluate_policy: eval_episodes episodes at eval_epsilon after training
         final_return=per_head["act"],
-        final_return_mean=float(np.mean(per_head["act"])) if n_mine else float("nan"),
+        final_return_mean=_mean(per_head["act"]),
+        greedy_return=greedy,
+        greedy_return_mean=_mean(greedy),
         eval_episodes=cfg.eval_episodes,
         eval_epsilon=cfg.eval_epsilon,
         eval_capped_episodes=int(np.asarray(ev.capped)[:n_mine].sum()),
+        greedy_capped_episodes=int(np.asarray(ev.greedy_capped)[:n_mine].sum()),
+        eps_anneal_env_steps=[
+            shape.warmup_chunks * shape.chunk_steps,
+            shape.warmup_chunks * shape.chunk_steps + round(cfg.eps_fraction * shape.total_steps),
+        ],
         eval_return_per_head=per_head,
         num_params=agent.num_params,
         num_params_lf_matched=matched,
@@ -470,12 +525,14 @@ def run(cfg: Config, out: Path, resume: bool = False) -> dict:
         num_processes=jax.process_count(),
     )
     if cfg.sweep:
-        summary["sweep"] = summarize_grid(grid.points, labels, per_head["act"])
+        summary["sweep"] = summarize_grid(grid.points, labels, per_head["act"], train_ret)
     atomic_write_text(pdir / "summary.json", json.dumps(summary, indent=2))
+    per = "run" if cfg.sweep else "seed"
     print(
-        f"lfjax: final_return per {'run' if cfg.sweep else 'seed'} {[round(x, 2) for x in per_head['act']]} "
-        f"(mean {summary['final_return_mean']:.2f} over {cfg.eval_episodes} episodes, "
-        f"eps {cfg.eval_epsilon}); {summary['wall_seconds']:.0f}s; outputs in {pdir}",
+        f"lfjax: train_return per {per} {[round(x, 2) for x in train_ret]} (training episodes of the last 5% of "
+        f"steps); final_return {[round(x, 2) for x in per_head['act']]} (mean {summary['final_return_mean']:.2f} "
+        f"over {cfg.eval_episodes} episodes, eps {cfg.eval_epsilon}); greedy {[round(x, 2) for x in greedy]}; "
+        f"{summary['wall_seconds']:.0f}s; outputs in {pdir}",
         flush=True,
     )
     if jax.process_count() > 1:

@@ -72,12 +72,18 @@ class ChunkMetrics(NamedTuple):
     epsilon: jax.Array  # [] at the end of the chunk
     loss: jax.Array  # [C] mean per-cell loss over the chunk's updates
     q_mean: jax.Array  # [C] mean per-cell Q of the taken actions
+    # [C] largest L2 norm of a cell's acting-time activations h_t^l over the chunk's
+    # steps and envs: the forward-in-time loop's gain shows here before a loss blows
+    # up (NaN for agents without activations carried in time: dqn)
+    h_norm: jax.Array
 
 
 class EvalResult(NamedTuple):
-    returns: jax.Array  # [P, N] P policy heads, N episodes each
+    returns: jax.Array  # [P, N] P policy heads, N episodes each, at eval_epsilon
     lengths: jax.Array  # [P, N]
     capped: jax.Array  # [P, N] episode hit eval_max_steps before ending
+    greedy_returns: jax.Array  # [N] the acting head at epsilon 0, same episodes' keys
+    greedy_capped: jax.Array  # [N]
 
 
 class TrainOutput(NamedTuple):
@@ -114,16 +120,42 @@ def epsilon_greedy(key: jax.Array, q: jax.Array, epsilon: jax.Array) -> jax.Arra
     return jnp.where(explore, jax.random.randint(k_action, (), 0, q.shape[0]), jnp.argmax(q))
 
 
-def linear_epsilon(total_steps: int):
-    """``schedule(env_steps, hyper)``: eps_start to eps_end over eps_fraction of the run."""
+def linear_epsilon(total_steps: int, anneal_start: int):
+    """``schedule(env_steps, hyper)``: eps_start to eps_end over ``eps_fraction x
+    total_steps`` env steps that begin at ``anneal_start`` (the first update).
+
+    The AD reference's semantics (``linear_schedule(..., max(step - learning_starts,
+    0))``): the replay warm-up acts at eps_start, so the anneal is not spent
+    before anything has been learnt.
+    """
 
     def schedule(env_steps, hyper: Hyper):
         decay = hyper.eps_fraction * total_steps
-        frac = jnp.minimum(1.0, env_steps.astype(jnp.float32) / jnp.maximum(decay, 1e-9))
+        since = jnp.maximum(env_steps - anneal_start, 0).astype(jnp.float32)
+        frac = jnp.minimum(1.0, since / jnp.maximum(decay, 1e-9))
         eps = hyper.eps_start + frac * (hyper.eps_end - hyper.eps_start)
-        return jnp.where(decay > 0, eps, hyper.eps_end)
+        return jnp.where(decay > 0, eps, jnp.where(env_steps >= anneal_start, hyper.eps_end, hyper.eps_start))
 
     return schedule
+
+
+TRAIN_RETURN_FRACTION = 0.05  # the paper's metric: training episodes of the last 5% of steps
+
+
+def tail_return(episodes, return_mean, fraction: float = TRAIN_RETURN_FRACTION):
+    """Mean return of the training episodes completed in the last ``fraction`` of
+    the chunks (the paper's curves: training returns, epsilon at its floor).
+
+    ``episodes``, ``return_mean``: ``[..., T]`` per-chunk counts and means (NaN
+    where a chunk completed none). Episodes weigh equally, not chunks. NaN if
+    the tail completed no episode. Works on numpy and jax arrays.
+    """
+    xp = jnp if isinstance(episodes, jax.Array) else np
+    n_tail = max(1, int(np.ceil(fraction * episodes.shape[-1])))
+    n = episodes[..., -n_tail:].astype(xp.float32)
+    total = xp.sum(xp.where(n > 0, xp.nan_to_num(return_mean[..., -n_tail:]) * n, 0.0), -1)
+    count = xp.sum(n, -1)
+    return xp.where(count > 0, total / xp.maximum(count, 1.0), xp.nan)
 
 
 def policy_heads(num_cells: int, act_on: str, per_cell: bool) -> tuple[tuple[str, ...], np.ndarray]:
@@ -145,6 +177,16 @@ def policy_heads(num_cells: int, act_on: str, per_cell: bool) -> tuple[tuple[str
             names.append(f"mean0-{i - 1}")
             rows.append(w)
     return tuple(names), np.stack(rows)
+
+
+def activation_norm(ctx, num_cells: int) -> jax.Array:
+    """``[C]``: the largest L2 norm over envs of each cell's activations in ``ctx``
+    (a context with ``h [E, C, W]``); NaN for an agent that carries none."""
+    h = getattr(ctx, "h", None)
+    if h is None:
+        return jnp.full((num_cells,), jnp.nan, jnp.float32)
+    chex.assert_rank(h, 3)
+    return jnp.max(jnp.sqrt(jnp.sum(jnp.square(h.astype(jnp.float32)), -1)), 0)
 
 
 def _broadcast(tree, n: int):
@@ -169,7 +211,7 @@ def make_trainer(cfg: Config, env: envs.EnvSpec | None = None) -> Trainer:
     agent = make_agent(cfg, env)
     n_env = cfg.num_envs
     buffer = replay.make_buffer(cfg.buffer_size, n_env, cfg.batch_size, agent.seq_len)
-    epsilon = linear_epsilon(shape.total_steps)
+    epsilon = linear_epsilon(shape.total_steps, shape.warmup_chunks * shape.chunk_steps)
     head_names, heads = policy_heads(agent.num_cells, cfg.act_on, cfg.eval_per_cell)
     act_w = jnp.asarray(heads[0])
     stored = agent.context_shape is not None
@@ -222,6 +264,7 @@ def make_trainer(cfg: Config, env: envs.EnvSpec | None = None) -> Trainer:
             jnp.sum(jnp.where(done, ep_return, 0.0)),
             jnp.sum(done).astype(jnp.int32),
             jnp.sum(jnp.where(done, ep_length, 0)),
+            activation_norm(ctx_new, agent.num_cells),
         )
         ts = ts._replace(
             buffer_state=buffer.add(ts.buffer_state, tr, t),
@@ -247,8 +290,8 @@ def make_trainer(cfg: Config, env: envs.EnvSpec | None = None) -> Trainer:
         def block(ts: TrainState, t0):
             steps_before = ts.env_steps
             ts_acts = t0 + jnp.arange(shape.acts_per_block)
-            ts, (ret, eps_done, lens) = jax.lax.scan(act_step, ts, ts_acts)
-            stats = (jnp.sum(ret), jnp.sum(eps_done), jnp.sum(lens))
+            ts, (ret, eps_done, lens, h_norm) = jax.lax.scan(act_step, ts, ts_acts)
+            stats = (jnp.sum(ret), jnp.sum(eps_done), jnp.sum(lens), jnp.max(h_norm, 0))
             c = agent.num_cells
             if with_updates:
                 written = jnp.full((shape.updates_per_block,), t0 + shape.acts_per_block)
@@ -265,7 +308,7 @@ def make_trainer(cfg: Config, env: envs.EnvSpec | None = None) -> Trainer:
             """Chunk number ``index`` of the run (an unbatched int: vmap with in_axes None)."""
             t0 = index * shape.blocks_per_chunk * shape.acts_per_block
             block_t0 = t0 + shape.acts_per_block * jnp.arange(shape.blocks_per_chunk)
-            ts, (ret, n_ep, lens, losses, qs) = jax.lax.scan(block, ts, block_t0)
+            ts, (ret, n_ep, lens, h_norm, losses, qs) = jax.lax.scan(block, ts, block_t0)
             n_ep_total = jnp.sum(n_ep)
             n_upd_total = shape.blocks_per_chunk * shape.updates_per_block
             nan = jnp.float32(jnp.nan)
@@ -278,6 +321,7 @@ def make_trainer(cfg: Config, env: envs.EnvSpec | None = None) -> Trainer:
                 epsilon=epsilon(ts.env_steps, ts.hyper),
                 loss=jnp.sum(losses, 0) / n_upd_total if with_updates else jnp.full((agent.num_cells,), nan),
                 q_mean=jnp.sum(qs, 0) / n_upd_total if with_updates else jnp.full((agent.num_cells,), nan),
+                h_norm=jnp.max(h_norm, 0),
             )
             return ts, metrics
 
@@ -287,9 +331,10 @@ def make_trainer(cfg: Config, env: envs.EnvSpec | None = None) -> Trainer:
     n_eval = cfg.eval_episodes
 
     def evaluate(params, key: jax.Array) -> EvalResult:
-        """``eval_episodes`` episodes per head, epsilon ``eval_epsilon``, same protocol."""
+        """``eval_episodes`` episodes per head at ``eval_epsilon`` (the reference's
+        evaluate_policy), and the acting head greedy; same protocol as training."""
 
-        def run_head(w, key):
+        def run_head(w, eps, key):
             k_reset, k_loop = jax.random.split(key)
             obs, env_state = envs.reset(env, k_reset, n_eval)
             zeros = jnp.zeros((n_eval,), jnp.float32)
@@ -311,7 +356,7 @@ def make_trainer(cfg: Config, env: envs.EnvSpec | None = None) -> Trainer:
                 key, k_act, k_env = jax.random.split(key, 3)
                 q, ctx_new = act_batch(params, ctx, obs)
                 a = jax.vmap(epsilon_greedy, in_axes=(0, 0, None))(
-                    jax.random.split(k_act, n_eval), jnp.einsum("eca,c->ea", q, w), cfg.eval_epsilon
+                    jax.random.split(k_act, n_eval), jnp.einsum("eca,c->ea", q, w), eps
                 )
                 obs, env_state, r, term, trunc, _ = envs.step(env, k_env, env_state, a)
                 live = jnp.logical_not(done)
@@ -332,8 +377,12 @@ def make_trainer(cfg: Config, env: envs.EnvSpec | None = None) -> Trainer:
         # One key for every head (common random numbers): heads that are the same
         # policy (the acting head and the top cell, under act_on=top) get the same
         # episodes, and differences between heads are the policies', not the dice's.
-        ret, length, capped = jax.vmap(run_head, in_axes=(0, None))(eval_heads, key)
-        return EvalResult(returns=ret, lengths=length, capped=capped)
+        ws = jnp.concatenate([eval_heads, eval_heads[:1]])
+        eps = jnp.concatenate([jnp.full((len(heads),), cfg.eval_epsilon, jnp.float32), jnp.zeros((1,), jnp.float32)])
+        ret, length, capped = jax.vmap(run_head, in_axes=(0, 0, None))(ws, eps, key)
+        return EvalResult(
+            returns=ret[:-1], lengths=length[:-1], capped=capped[:-1], greedy_returns=ret[-1], greedy_capped=capped[-1]
+        )
 
     return Trainer(
         cfg=cfg,

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from lfjax.config import make_config
-from lfjax.train import make_train, seed_keys
+from lfjax.train import make_train, seed_keys, tail_return
 
 TINY = [
     "env=breakout",
@@ -52,6 +52,9 @@ def test_smoke_run_writes_every_output(smoke_run):
         "total_steps",
         "num_seeds",
         "final_return",
+        "train_return",
+        "greedy_return",
+        "eps_anneal_env_steps",
         "steps_per_second",
         "wall_seconds",
         "num_params",
@@ -82,6 +85,10 @@ def test_cli_matches_pure_train_and_is_reproducible(smoke_run):
         np.testing.assert_allclose(cli_loss, np.asarray(outs.metrics.loss[seed, :, 0]), rtol=1e-4, equal_nan=True)
     summary = json.loads((out / "summary.json").read_text())
     np.testing.assert_allclose(summary["final_return"], np.asarray(outs.eval.returns[:, 0]).mean(-1), rtol=1e-6)
+    np.testing.assert_allclose(summary["greedy_return"], np.asarray(outs.eval.greedy_returns).mean(-1), rtol=1e-6)
+    # the paper's metric, from the pure run's chunk metrics: the episodes of the last 5% of chunks
+    want = tail_return(np.asarray(outs.metrics.episodes), np.asarray(outs.metrics.return_mean))
+    np.testing.assert_allclose(summary["train_return"], want, rtol=1e-5)
     # and the pure function is deterministic
     again = jax.jit(jax.vmap(make_train(cfg)))(seed_keys(cfg.seed, cfg.num_seeds))
     for a, b in zip(jax.tree.leaves(outs.metrics), jax.tree.leaves(again.metrics), strict=True):

@@ -194,10 +194,37 @@ def test_a_changed_definition_is_refused(tiny_root, tmp_path, capsys):
     assert "holds a run of another config" in capsys.readouterr().err
 
 
-def test_report_lists_paper_numbers(tiny_root):
+def test_report_compares_at_the_same_step_count(tiny_root):
     md = (tiny_root / "RESULTS.md").read_text()
-    assert "| Breakout |" in md and "~28" in md  # paper AD on Breakout, next to ours
+    # the paper has no value read at 3k steps: its columns stay empty rather than show the 5M numbers
+    row = next(line for line in md.splitlines() if line.startswith("| Breakout | 3k |"))
+    assert row.endswith("| - | - | - |") and "~28" not in row
+    assert "train / eval" in md  # both metrics, named
     assert report.write_report(tiny_root) == tiny_root / "RESULTS.md"
+
+
+def test_paper_values_are_read_at_the_budget_step_counts():
+    from experiments import paper
+
+    assert paper.reference("asterix", 1_000_000).ad == 12.0  # not the 5M value (22)
+    assert paper.reference("asterix", 5_000_000).ad == 22.0
+    assert paper.target("breakout", 1_000_000, "lf") == 10.0
+    assert paper.target("breakout", 1_000_000, "dqn_minatar") == 9.0  # the MinAtar DQN's
+    assert paper.target("cartpole", 200_000, "ad") == 450.0
+    assert paper.reference("breakout", 3_000) is None
+    for (task, steps), ref in paper.AT_STEPS.items():
+        assert ref.source, (task, steps)
+
+
+def test_train_return_of_a_run_without_it_comes_from_its_metrics(tmp_path):
+    """Runs that predate the metric get it from metrics.csv, exactly as lfjax.run computes it."""
+    rows = []
+    for chunk in range(20):
+        for seed in range(2):
+            rows.append(dict(seed=seed, env_steps=(chunk + 1) * 100, episodes=seed + 1, return_mean=chunk + seed))
+    rec = report.RunRecord("x", "cpu", "breakout", "lf", dict(num_seeds=2), rows=rows)
+    # the last 5% of 20 chunks is the last chunk: chunk 19's mean per seed
+    assert report.train_return(rec) == [19.0, 20.0]
 
 
 def test_a_diverged_run_is_recorded_and_not_rerun(tmp_path, monkeypatch, capsys):
@@ -216,5 +243,5 @@ def test_a_diverged_run_is_recorded_and_not_rerun(tmp_path, monkeypatch, capsys)
     assert exprun.main(argv) == 0
     assert "diverged before" in capsys.readouterr().out
     md = (tmp_path / "RESULTS.md").read_text()
-    assert "| Acrobot | missing | missing | diverged |" in md
+    assert "| Acrobot | 3k | missing | missing | diverged |" in md
     assert "- acrobot-dqn: diverged at env step" in md

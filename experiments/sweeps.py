@@ -1,0 +1,234 @@
+"""Named diagnostic sweeps: ``python -m experiments.sweeps NAME [RUN ...]``, ``... report``.
+
+A sweep is a set of single ``lfjax.train`` runs that differ in a few settings
+from a common base: the Asterix diagnosis, the stability study, the search
+behind the classic-control preset. Each run writes an ordinary run directory
+``experiments/results/<sweep>/<run>/``; a finished run (``summary.json``) is
+skipped, an interrupted one resumes from its checkpoint, a diverged one is
+recorded (``diverged.json``) and not rerun. ``report`` writes
+``experiments/SWEEPS.md`` from whatever runs exist.
+
+Every run here is one command anyone can rerun; the table gives the exact
+overrides next to the results.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent / "results"
+MD = Path(__file__).resolve().parent / "SWEEPS.md"
+
+
+@dataclass(frozen=True)
+class Sweep:
+    name: str
+    question: str
+    base: dict
+    runs: dict  # run name -> overrides on top of base
+
+
+# dqn_minatar's own settings, for moving the matched MLP DQN onto them one at a time
+_MINATAR_SCHEDULE = dict(num_envs=1, batch_size=32, train_every=1, target_update_every=1000, buffer_size=100_000)
+_MINATAR_OPT = dict(optimizer="rmsprop", lr=2.5e-4, loss="huber")
+
+SWEEPS = {
+    "asterix": Sweep(
+        "asterix",
+        "Why the cpu preset does not learn Asterix while dqn_minatar does, in the same harness: move the "
+        "settings one at a time between the two.",
+        dict(env="asterix", total_steps=1_000_000, num_seeds=2, checkpoint_every=250_000),
+        {
+            # control: dqn_minatar with its own preset (1 env, batch 32 every step, target 1000, RMSprop, Huber)
+            "conv-minatar": dict(agent="dqn_minatar"),
+            # dqn_minatar's conv net on the cpu preset's schedule (16 envs, batch 128 every 4 steps,
+            # target every 4000, replay 200k), its own optimiser, loss and eps floor
+            "conv-cpu-schedule": dict(
+                agent="dqn_minatar",
+                num_envs=16,
+                batch_size=128,
+                train_every=4,
+                target_update_every=4000,
+                buffer_size=200_000,
+                learning_starts=20_000,
+            ),
+            # the matched MLP DQN on everything of dqn_minatar's but the network
+            "mlp-minatar-settings": dict(
+                agent="dqn",
+                **_MINATAR_SCHEDULE,
+                **_MINATAR_OPT,
+                learning_starts=5000,
+                eps_end=0.1,
+                double_q=False,
+                layer_update="loop",
+            ),
+            "mlp-cpu": dict(agent="dqn"),
+            "lf-cpu": dict(agent="lf"),
+        },
+    ),
+}
+
+
+def run_dir(sweep: str, run: str) -> Path:
+    return ROOT / sweep / run
+
+
+def overrides(sweep: Sweep, run: str) -> dict:
+    return dict(sweep.base, **sweep.runs[run], progress=False)
+
+
+def run_one(sweep: Sweep, run: str) -> str:
+    """Train one run unless it is done or diverged; returns its status afterwards."""
+    from lfjax import run as lfrun
+    from lfjax.config import make_config
+
+    out = run_dir(sweep.name, run)
+    if (out / "summary.json").is_file():
+        return "done"
+    if (out / "diverged.json").is_file():
+        return "diverged"
+    resume = (out / "checkpoint" / "state.msgpack").is_file()
+    cfg = make_config(overrides(sweep, run), out=str(out), overwrite=True)
+    if resume:
+        cfg, _ = lfrun.resume_config({"resume": str(out)})
+    out.mkdir(parents=True, exist_ok=True)
+    print(f"sweeps: {sweep.name}/{run} {'resuming' if resume else 'starting'}", flush=True)
+    try:
+        lfrun.run(cfg, out, resume=resume)
+    except lfrun.Diverged as e:
+        lfrun.atomic_write_text(out / "diverged.json", json.dumps(dict(message=str(e)), indent=2))
+        (out / "checkpoint" / "state.msgpack").unlink(missing_ok=True)
+        return "diverged"
+    (out / "checkpoint" / "state.msgpack").unlink(missing_ok=True)  # the replay is only for resuming
+    return "done"
+
+
+# ---------------------------------------------------------------------------
+# report
+# ---------------------------------------------------------------------------
+
+
+def _curve(out: Path, num_seeds: int, fractions=(0.25, 0.5, 0.75, 1.0)) -> list[str]:
+    """Training return (mean over seeds of the episodes in the 5% of steps before each point)."""
+    from lfjax.run import read_metrics
+    from lfjax.train import tail_return
+
+    if not (out / "metrics.csv").is_file():
+        return ["-"] * len(fractions)
+    try:
+        m = read_metrics(out / "metrics.csv", num_seeds)
+    except (ValueError, IndexError):
+        return ["-"] * len(fractions)
+    total = json.loads((out / "config.json").read_text())["total_steps"]
+    n_chunks = max(1, round(total / max(1, int(m["env_steps"][0, 0]))))
+    cols = []
+    for f in fractions:
+        upto = int(round(f * n_chunks))
+        if upto > m["episodes"].shape[1] or upto < 1:
+            cols.append("-")
+            continue
+        # the same 5% window the summary uses, ending at this point of the run
+        width = max(1, int(np.ceil(0.05 * n_chunks)))
+        tr = tail_return(m["episodes"][:, upto - width : upto], m["return_mean"][:, upto - width : upto], 1.0)
+        cols.append(f"{np.nanmean(tr):.2f}" if np.isfinite(tr).any() else "-")
+    return cols
+
+
+def sweep_section(sweep: Sweep) -> list[str]:
+    lines = [f"## {sweep.name}", "", sweep.question, "", f"Base: `{_kv(sweep.base)}`", ""]
+    lines += [
+        "| run | overrides | train return at 25% / 50% / 75% / 100% | train per seed | eval (eps 0.05) "
+        "| greedy | status | wall |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for run, over in sweep.runs.items():
+        out = run_dir(sweep.name, run)
+        n = sweep.base.get("num_seeds", 1)
+        status, tr, ev, gr, wall = "not run", "-", "-", "-", "-"
+        if (out / "summary.json").is_file():
+            s = json.loads((out / "summary.json").read_text())
+            status = "done"
+            from lfjax.run import train_returns
+
+            # runs started before summary.json had it: the same numbers from metrics.csv
+            per_seed = s.get("train_return") or train_returns(out / "metrics.csv", n)
+            tr = ", ".join(f"{x:.2f}" for x in per_seed)
+            ev = f"{s['final_return_mean']:.2f}"
+            gr = f"{s['greedy_return_mean']:.2f}" if "greedy_return_mean" in s else "-"
+            wall = f"{s['wall_seconds'] / 60:.0f} min"
+        elif (out / "diverged.json").is_file():
+            status = json.loads((out / "diverged.json").read_text())["message"]
+        elif (out / "metrics.csv").is_file():
+            status = "running or interrupted"
+        curve = " / ".join(_curve(out, n)) if out.is_dir() else "-"
+        lines.append(f"| {run} | `{_kv(over)}` | {curve} | {tr} | {ev} | {gr} | {status} | {wall} |")
+    return lines + [""]
+
+
+def _kv(d: dict) -> str:
+    def fmt(v):
+        return "[" + ",".join(str(x) for x in v) + "]" if isinstance(v, tuple | list) else str(v).lower()
+
+    return " ".join(f"{k}={fmt(v)}" for k, v in d.items())
+
+
+def write_report() -> Path:
+    body = [
+        "# Diagnostic sweeps",
+        "",
+        "Generated by `python -m experiments.sweeps report` from `results/<sweep>/<run>/`; do not edit by hand.",
+        "Rerun one: `python -m experiments.sweeps <sweep> <run>` (the overrides below on the base, on",
+        "`python -m lfjax.train`). Train return: the paper's metric (training episodes of the last 5% of steps",
+        "before each point, mean over seeds).",
+        "",
+    ]
+    for sweep in SWEEPS.values():
+        if (ROOT / sweep.name).is_dir():
+            body += sweep_section(sweep)
+    MD.write_text("\n".join(body))
+    print(f"sweeps: wrote {MD}", flush=True)
+    return MD
+
+
+def main(argv: list[str] | None = None) -> int:
+    from lfjax.config import ConfigError
+    from lfjax.run import graceful_stop_signals
+
+    argv = sys.argv[1:] if argv is None else argv
+    if argv == ["report"]:
+        write_report()
+        return 0
+    if not argv or argv[0] not in SWEEPS:
+        print(f"usage: python -m experiments.sweeps {{{'|'.join(SWEEPS)}}} [RUN ...] | report", file=sys.stderr)
+        return 2
+    sweep = SWEEPS[argv[0]]
+    runs = argv[1:] or list(sweep.runs)
+    bad = [r for r in runs if r not in sweep.runs]
+    if bad:
+        print(f"error: run {bad[0]!r} not in sweep {sweep.name!r}; accepted: {', '.join(sweep.runs)}", file=sys.stderr)
+        return 2
+    graceful_stop_signals()
+    started = time.time()
+    try:
+        for run in runs:
+            print(f"sweeps: {sweep.name}/{run}: {run_one(sweep, run)}", flush=True)
+    except KeyboardInterrupt:
+        print("sweeps: interrupted; rerun the same command to continue", file=sys.stderr)
+        return 130
+    except ConfigError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    finally:
+        write_report()
+    print(f"sweeps: {time.time() - started:.0f} s", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,40 @@
+"""Environment names and task families, without importing gymnax.
+
+The config resolves presets by family (a MinAtar game or a classic-control
+task) before anything is built, so the name table lives apart from
+:mod:`lfjax.envs`, which builds the environments.
+"""
+
+from __future__ import annotations
+
+from lfjax.errors import ConfigError
+
+SHORT_NAMES = {
+    "breakout": "Breakout-MinAtar",
+    "asterix": "Asterix-MinAtar",
+    "freeway": "Freeway-MinAtar",
+    "space_invaders": "SpaceInvaders-MinAtar",
+    "seaquest": "Seaquest-MinAtar",
+    "cartpole": "CartPole-v1",
+    "acrobot": "Acrobot-v1",
+    "mountain_car": "MountainCar-v0",
+}
+GYMNAX_IDS = {v: v for v in SHORT_NAMES.values()}
+FAMILIES = ("minatar", "classic")
+
+
+def resolve_env_name(name: str) -> str:
+    """Short name or gymnax id -> gymnax id; :class:`ConfigError` otherwise."""
+    if name in SHORT_NAMES:
+        return SHORT_NAMES[name]
+    if name in GYMNAX_IDS:
+        return name
+    raise ConfigError(
+        f"env={name!r} is not accepted; choose one of: {', '.join(SHORT_NAMES)} "
+        f"(or a gymnax id: {', '.join(GYMNAX_IDS)})"
+    )
+
+
+def env_family(name: str) -> str:
+    """``minatar`` or ``classic``: which family's preset a run gets."""
+    return "minatar" if resolve_env_name(name).endswith("-MinAtar") else "classic"

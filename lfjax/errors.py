@@ -1,0 +1,5 @@
+"""Errors every layer may raise, in a module that imports nothing of lfjax."""
+
+
+class ConfigError(ValueError):
+    """A bad setting. The message is one line, meant to be shown as is."""

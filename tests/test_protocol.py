@@ -1,0 +1,52 @@
+"""The training protocol: the epsilon schedule and the paper's metric (training return)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from lfjax.hyper import from_config
+from lfjax.train import linear_epsilon, make_train, seed_keys, tail_return
+from tests.helpers import tiny_cfg
+
+
+def test_epsilon_anneal_starts_at_the_first_update():
+    """The reference's schedule: eps_start until learning starts, then linear over
+    eps_fraction x total_steps env steps, then eps_end."""
+    cfg = tiny_cfg(eps_start=1.0, eps_end=0.1, eps_fraction=0.5, total_steps=2000)
+    hyper = from_config(cfg)
+    sched = jax.jit(linear_epsilon(2000, 400))
+    got = [float(sched(jnp.int32(s), hyper)) for s in (0, 399, 400, 900, 1400, 1900)]
+    # decay over 0.5 x 2000 = 1000 steps from step 400: half way at 900, floor at 1400
+    np.testing.assert_allclose(got, [1.0, 1.0, 1.0, 0.55, 0.1, 0.1], rtol=1e-6)
+
+
+def test_epsilon_without_anneal_is_start_then_floor():
+    hyper = from_config(tiny_cfg(eps_start=1.0, eps_end=0.05, eps_fraction=0.0))
+    sched = linear_epsilon(2000, 400)
+    assert float(sched(jnp.int32(399), hyper)) == 1.0
+    assert float(sched(jnp.int32(400), hyper)) == pytest.approx(0.05)
+
+
+def test_training_run_holds_epsilon_through_the_warm_up():
+    cfg = tiny_cfg(total_steps=2000, learning_starts=400, log_interval=200, eps_fraction=0.5)
+    out = jax.jit(make_train(cfg))(seed_keys(0, 1)[0])
+    eps = np.asarray(out.metrics.epsilon)
+    steps = np.asarray(out.metrics.env_steps)
+    assert steps[1] == 400  # two warm-up chunks of 200 steps
+    np.testing.assert_array_equal(eps[:2], 1.0)  # no anneal while nothing is learnt
+    # after warm-up: linear from step 400 over 1000 steps
+    want = 1.0 + np.clip((steps - 400) / 1000, 0.0, 1.0) * (cfg.eps_end - 1.0)
+    np.testing.assert_allclose(eps, want, rtol=1e-5)
+
+
+def test_tail_return_weighs_episodes_not_chunks():
+    episodes = np.array([[4, 0, 2, 3], [1, 1, 0, 0]])
+    return_mean = np.array([[9.0, np.nan, 1.0, 2.0], [5.0, 7.0, np.nan, np.nan]])
+    got = tail_return(episodes, return_mean, fraction=0.5)  # the last 2 of 4 chunks
+    np.testing.assert_allclose(got[0], (2 * 1.0 + 3 * 2.0) / 5)
+    assert np.isnan(got[1])  # no episode ended in the tail
+    # the default fraction takes at least one chunk: here the last of 4
+    np.testing.assert_allclose(tail_return(episodes, return_mean)[0], 2.0)
+    # the jax version agrees
+    np.testing.assert_allclose(tail_return(jnp.asarray(episodes), jnp.asarray(return_mean), 0.5)[0], got[0])
