@@ -68,8 +68,59 @@ SWEEPS = {
                 double_q=False,
                 layer_update="loop",
             ),
+            # the cpu schedule's 16 envs, but dqn_minatar's updates: batch 32 every env step, target every 1000
+            "conv-16envs": dict(
+                agent="dqn_minatar", num_envs=16, train_every=1, buffer_size=200_000, learning_starts=20_000
+            ),
+            # the cpu schedule with dqn_minatar's target period (1000 env steps)
+            "conv-cpu-schedule-target1000": dict(
+                agent="dqn_minatar",
+                num_envs=16,
+                batch_size=128,
+                train_every=4,
+                target_update_every=1000,
+                buffer_size=200_000,
+                learning_starts=20_000,
+            ),
             "mlp-cpu": dict(agent="dqn"),
             "lf-cpu": dict(agent="lf"),
+        },
+    ),
+    "stability": Sweep(
+        "stability",
+        "Why LF without LayerNorm diverges (v1: every classic task, and Asterix at 630k): the forward-in-time "
+        "loop's gain, the unnormalised relu h feeding Q = <tanh(W_q h), h>, or the target period? CartPole "
+        "diverged fastest (v1: 66k steps), so the mechanism is studied there; h_norm_cell<l> in metrics.csv is "
+        "the largest activation norm per log interval.",
+        # the v1 cpu preset's values, spelled out so that later preset changes do not move the study
+        dict(
+            env="cartpole",
+            agent="lf",
+            total_steps=200_000,
+            num_seeds=2,
+            checkpoint_every=50_000,
+            num_envs=16,
+            layers=(128, 64, 64),
+            lr=3e-4,
+            batch_size=128,
+            train_every=4,
+            buffer_size=200_000,
+            learning_starts=20_000,
+            target_update_every=4000,
+            double_q=True,
+            act_on="mean",
+            layer_norm=False,
+            max_grad_norm=0.0,
+            loss="mse",
+            eps_end=0.01,
+            eps_fraction=0.1,
+        ),
+        {
+            "lf": dict(),  # the MinAtar cpu preset's LF cell as it is: no LayerNorm, no clipping, MSE
+            "lf-nofwd": dict(forward_connections=False),  # no loop through time
+            "lf-target500": dict(target_update_every=500),
+            "lf-clip": dict(max_grad_norm=1.0),  # per-cell gradient clipping
+            "lf-layernorm": dict(layer_norm=True),
         },
     ),
 }

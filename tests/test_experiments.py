@@ -245,3 +245,39 @@ def test_a_diverged_run_is_recorded_and_not_rerun(tmp_path, monkeypatch, capsys)
     md = (tmp_path / "RESULTS.md").read_text()
     assert "| Acrobot | 3k | missing | missing | diverged |" in md
     assert "- acrobot-dqn: diverged at env step" in md
+
+
+def test_a_diagnostic_sweep_runs_skips_and_reports(tmp_path, monkeypatch, capsys):
+    from experiments import sweeps
+
+    tiny = sweeps.Sweep(
+        "tinysweep",
+        "does the sweep driver work?",
+        dict(
+            env="cartpole",
+            total_steps=2000,
+            num_seeds=2,
+            layers=(8, 6),
+            num_envs=4,
+            batch_size=16,
+            buffer_size=1000,
+            learning_starts=400,
+            eval_episodes=2,
+            eval_max_steps=100,
+        ),
+        {"a": dict(), "b": dict(lr=1e-3)},
+    )
+    monkeypatch.setattr(sweeps, "ROOT", tmp_path / "results")
+    monkeypatch.setattr(sweeps, "MD", tmp_path / "SWEEPS.md")
+    monkeypatch.setitem(sweeps.SWEEPS, "tinysweep", tiny)
+    assert sweeps.main(["tinysweep"]) == 0
+    summary = json.loads((tmp_path / "results" / "tinysweep" / "b" / "summary.json").read_text())
+    assert summary["agent"] == "lf" and len(summary["train_return"]) == 2
+    cfg = json.loads((tmp_path / "results" / "tinysweep" / "b" / "config.json").read_text())
+    assert cfg["lr"] == 1e-3 and cfg["layers"] == [8, 6]
+    md = (tmp_path / "SWEEPS.md").read_text()
+    assert "| a | `` |" in md and "| b | `lr=0.001` |" in md and md.count("| done |") == 2
+    capsys.readouterr()
+    assert sweeps.main(["tinysweep", "a"]) == 0  # done: skipped, not rerun
+    assert "tinysweep/a: done" in capsys.readouterr().out
+    assert sweeps.main(["tinysweep", "nope"]) == 2
