@@ -84,6 +84,10 @@ SWEEPS = {
             ),
             "mlp-cpu": dict(agent="dqn"),
             "lf-cpu": dict(agent="lf"),
+            # LayerNorm in every LF cell (AD's normalisation; PQN's MLPs learn MinAtar with it)
+            "lf-cpu-layernorm": dict(agent="lf", layer_norm=True),
+            "mlp-cpu-layernorm": dict(agent="dqn", layer_norm=True),
+            "ad-cpu": dict(agent="ad"),
         },
     ),
     "stability": Sweep(
@@ -121,6 +125,39 @@ SWEEPS = {
             "lf-target500": dict(target_update_every=500),
             "lf-clip": dict(max_grad_norm=1.0),  # per-cell gradient clipping
             "lf-layernorm": dict(layer_norm=True),
+        },
+    ),
+    "classic-preset": Sweep(
+        "classic-preset",
+        "The classic-control cpu preset: how many samples per env step (replay ratio) and which target period, "
+        "for lf (LayerNorm, the stability fix) and dqn, on CartPole at the cpu budget (200k steps). The AD "
+        "reference samples 256 transitions per env step (batch 512 every 2) with the target copied every 1000; "
+        "CleanRL's CartPole DQN 12.8 (batch 128 every 10), target every 500.",
+        dict(
+            env="cartpole",
+            total_steps=200_000,
+            num_seeds=2,
+            checkpoint_every=50_000,
+            layers=(128, 64, 64),
+            lr=2.5e-4,
+            batch_size=128,
+            buffer_size=50_000,
+            learning_starts=10_000,
+            eps_end=0.01,
+            eps_fraction=0.1,
+            double_q=True,
+            act_on="mean",
+            layer_norm=True,
+        ),
+        {
+            # 128 samples per env step (4 envs, an update of 128 every env step), target every 1000
+            "lf-ratio128-t1000": dict(agent="lf", num_envs=4, train_every=1, target_update_every=1000),
+            "dqn-ratio128-t1000": dict(agent="dqn", num_envs=4, train_every=1, target_update_every=1000),
+            # 32 samples per env step (the MinAtar cpu preset's ratio), target every 1000
+            "lf-ratio32-t1000": dict(agent="lf", num_envs=4, train_every=4, target_update_every=1000),
+            "dqn-ratio32-t1000": dict(agent="dqn", num_envs=4, train_every=4, target_update_every=1000),
+            # 32 per step, target every 4000 (the MinAtar cpu preset's period)
+            "lf-ratio32-t4000": dict(agent="lf", num_envs=4, train_every=4, target_update_every=4000),
         },
     ),
 }

@@ -61,7 +61,7 @@ class Config:
     forward_connections: bool = True  # cell l reads h_{t-1}^{l+1}
     input_skip: bool = False  # AD: every cell above the first also reads x_t
     recurrent: bool = False  # AD: cell l reads its own h_{t-1}^l
-    layer_norm: bool = False  # AD: h = LayerNorm(relu(W u + b))
+    layer_norm: bool = False  # h = LayerNorm(relu(W u + b)): AD turns it on; also the MLP DQN's hidden layers
     attention: str = "lf"  # lf: tanh(W_q h); ad: 8-head weights from u
     num_heads: int = 8
     act_on: str = "top"  # which Q acts: the top cell's or the mean of cells

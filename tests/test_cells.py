@@ -103,3 +103,31 @@ def test_padding_is_inert(spec):
     g = jax.grad(lambda p: cell_apply(p, jnp.pad(u, (0, 4)), spec, mask)[1].sum())(pp)
     np.testing.assert_array_equal(g["w_in"][d_in:], 0.0)
     np.testing.assert_array_equal(g["w_in"][:, w:], 0.0)
+
+
+@pytest.mark.parametrize("layer_norm", [False, True])
+def test_forward_in_time_loop_is_bounded_only_with_layer_norm(layer_norm):
+    """The LF divergence's mechanism (experiments/SWEEPS.md, stability): cell l reads
+    h_{t-1}^{l+1}, whose input holds h_t^l, so the stack is a recurrent loop through
+    time; with unnormalised relu activations its gain compounds over an episode.
+    LayerNorm (scale 1, bias 0) bounds every cell's ||h_t^l|| by sqrt(W_l) at every
+    step, whatever the weights; without it, weights of gain > 1 grow h geometrically."""
+    from lfjax.network import NetSpec, init_network, network_step, zero_context
+
+    spec = NetSpec(widths=(16, 8, 8), obs_dim=5, cell=CellSpec(num_actions=3, layer_norm=layer_norm), forward=True)
+    params = init_network(jax.random.key(1), spec)
+    params = dict(params, w_in=params["w_in"] * 4.0)  # a loop gain above 1
+    x = jnp.abs(jax.random.normal(jax.random.key(2), (5,)))
+
+    def step(ctx, _):
+        out = network_step(params, spec, ctx, x)
+        return type(ctx)(h=out.h), jnp.linalg.norm(out.h, axis=-1)
+
+    _, norms = jax.lax.scan(step, zero_context(spec), None, length=40)  # [T, L]
+    norms = np.asarray(norms)
+    if layer_norm:
+        bound = np.sqrt(np.asarray(spec.widths, np.float32)) + 1e-4
+        assert (norms <= bound).all(), norms.max(0)
+    else:
+        # the same weights, no normalisation: within a few dozen steps it reaches 1e3x its first step
+        assert norms.max() > 1e3 * norms[0].max()

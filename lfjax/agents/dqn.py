@@ -16,11 +16,14 @@ from lfjax.replay import Transition
 class MLP(nn.Module):
     widths: Sequence[int]
     num_actions: int
+    layer_norm: bool = False  # LayerNorm after every hidden relu, as the LF/AD cell's switch does
 
     @nn.compact
     def __call__(self, x):
         for w in self.widths:
             x = nn.relu(nn.Dense(w)(x))
+            if self.layer_norm:
+                x = nn.LayerNorm(epsilon=1e-6)(x)
         return nn.Dense(self.num_actions)(x)
 
 
@@ -91,7 +94,7 @@ def make_dqn_agent(cfg, obs_dim: int, obs_shape: tuple[int, ...], num_actions: i
         net = MinAtarQNet(obs_shape=tuple(obs_shape), num_actions=num_actions)
     else:
         widths = cfg.dqn_layers or matched_widths(lf_params, obs_dim, num_actions, cfg.layers)
-        net = MLP(widths=tuple(widths), num_actions=num_actions)
+        net = MLP(widths=tuple(widths), num_actions=num_actions, layer_norm=cfg.layer_norm)
     opt = make_optimizer(cfg)
 
     def init(key):
