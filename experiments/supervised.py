@@ -78,7 +78,11 @@ VARIANTS: dict[str, list[tuple[str, str, dict]]] = {
         ("medium-p2", "lf", dict(layers=(256, 256), presentations=2)),
     ],
     # the small LF net overfits MNIST (train accuracy ~100% by epoch 10): longer, with AdamW's decay
-    "mnist": [("small-wd", "lf", dict(layers=(256, 256), epochs=30, weight_decay=0.1, layer_update="loop"))],
+    "mnist": [
+        ("small-wd", "lf", dict(layers=(256, 256), epochs=30, weight_decay=0.1, layer_update="loop")),
+        ("small-mse", "lf", dict(layers=(256, 256), epochs=15, loss="mse", layer_update="loop")),
+        ("small-mse", "backprop", dict(layers=(256, 256), epochs=15, loss="mse", layer_update="loop")),
+    ],
 }
 MODELS = ("lf", "ad", "backprop")
 SEEDS = {"digits": 3, "mnist": 1, "cifar10": 1}
@@ -194,9 +198,10 @@ def write_table(rows: list[dict], status: dict[str, str]) -> str:
         "",
         "Written by `python -m experiments.supervised` (issue 17; `lfjax.classify`). Test accuracy of",
         "the prediction (the mean of the cells' class scores) after the last epoch, mean and spread",
-        "(std) over seeds; per cell: each cell alone. Cells train on their own cross-entropy only, no",
-        "error crosses cells; `backprop` is an MLP of about the LF net's parameters trained end to end",
-        "on the same loss, same harness. Wall time: one `lfjax.classify` run (all its seeds vmapped in",
+        "(std) over seeds; per cell: each cell alone. Each cell trains on its own loss only",
+        "(cross-entropy, or MSE to one-hot in `-mse` rows), no error crosses cells; `backprop` is an",
+        "MLP of about the same size's LF net's parameters, trained end to end on the same loss, in the",
+        "same harness. Wall time: one `lfjax.classify` run (all its seeds vmapped in",
         "one jit, compile and evaluation included) on this 2-core CPU, which other jobs shared.",
         "",
         "| data | model | size | widths | params | epochs | seeds | test acc | per cell | wall s | paper (LF) |",
@@ -204,9 +209,10 @@ def write_table(rows: list[dict], status: dict[str, str]) -> str:
     ]
     for r in rows:
         paper = f"{PAPER[r['data']] * 100:.2f}%" if r["data"] in PAPER else "-"
+        spread = f" ± {r['test_acc_std'] * 100:.2f}" if r["seeds"] > 1 else ""
         lines.append(
             f"| {r['data']} | {r['model']} | {r['size']} | {r['layers']} | {r['num_params']:,} | {r['epochs']} | "
-            f"{r['seeds']} | {r['test_acc_mean'] * 100:.2f}% ± {r['test_acc_std'] * 100:.2f} | "
+            f"{r['seeds']} | {r['test_acc_mean'] * 100:.2f}%{spread} | "
             f"{', '.join(f'{c * 100:.1f}' for c in r['test_acc_per_cell'])} | {r['wall_seconds']} | {paper} |"
         )
     missing = {k: v for k, v in status.items() if v}

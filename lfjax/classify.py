@@ -15,15 +15,16 @@ The RL cells of :mod:`lfjax.cells`, stacked and trained exactly as in
   cell's own widths (``loop``; same numbers), and the optimiser is vmapped
   over cells too, so nothing couples them.
 - **Which loss.** ``loss=ce`` (default): softmax cross-entropy of the cell's
-  class scores. ``loss=mse``: squared error to the one-hot label, which is
-  what the RL cell's TD loss becomes if classification is read as a one-step
-  bandit (reward 1 for the right class, gamma 0, every class's reward
-  observed). The cell itself implies neither: its output is a score vector,
-  and the RL loss was MSE only because the target there is a real-valued
-  return. Cross-entropy is the default because it is the loss a supervised
-  baseline uses (the backprop MLP here uses the same ``loss``, so the
-  comparison is like with like) and it measured better on digits
-  (``experiments/SUPERVISED.md`` has both).
+  class scores. ``loss=mse``: squared error to the one-hot label, summed over
+  classes. MSE is what the RL cell's own loss becomes if classification is
+  read as a one-step bandit (reward 1 for the right class, gamma 0, every
+  class's reward observed): the cell is a regressor of values, and the paper
+  gives it no other loss. Cross-entropy is the default because it is the
+  loss of supervised classification (the setting of the paper's MNIST and
+  CIFAR-10 numbers, for which the thread names no loss), and the backprop
+  MLP here uses the same ``loss`` either way, so the comparison stays like
+  with like. Measured on digits (``experiments/SUPERVISED.md``, 3 seeds),
+  MSE did as well or better, for LF and for the MLP alike.
 - **Prediction.** The mean of the cells' scores, as AD acts on the mean of
   its cells' Q-values; every cell's own accuracy is reported too.
 
