@@ -23,8 +23,9 @@ The RL cells of :mod:`lfjax.cells`, stacked and trained exactly as in
   loss of supervised classification (the setting of the paper's MNIST and
   CIFAR-10 numbers, for which the thread names no loss), and the backprop
   MLP here uses the same ``loss`` either way, so the comparison stays like
-  with like. Measured on digits (``experiments/SUPERVISED.md``, 3 seeds),
-  MSE did as well or better, for LF and for the MLP alike.
+  with like. Measured (``experiments/SUPERVISED.md``): on digits MSE did as
+  well or better, for LF and the MLP alike; on MNIST it cost LF 0.8 points
+  (97.8% against 98.6%, same net and epochs) while the MLP was level.
 - **Prediction.** The mean of the cells' scores, as AD acts on the mean of
   its cells' Q-values; every cell's own accuracy is reported too.
 
