@@ -86,6 +86,10 @@ SWEEPS = {
             "lf-cpu": dict(agent="lf"),
             # LayerNorm in every LF cell (AD's normalisation; PQN's MLPs learn MinAtar with it)
             "lf-cpu-layernorm": dict(agent="lf", layer_norm=True),
+            # and dqn_minatar's update count: batch 32 every env step (16 updates per vectorised step)
+            "lf-cpu-layernorm-updates": dict(
+                agent="lf", layer_norm=True, batch_size=32, train_every=1, target_update_every=1000
+            ),
             "mlp-cpu-layernorm": dict(agent="dqn", layer_norm=True),
             "ad-cpu": dict(agent="ad"),
         },

@@ -175,7 +175,13 @@ _CPU_LF = dict(
 )
 
 PRESET_OVERRIDES: dict[tuple[str, str], dict] = {
-    ("lf", "cpu"): _CPU_LF,
+    # LayerNorm in every LF cell: without it the forward-in-time loop (cell l reads
+    # h_{t-1}^{l+1}, whose input holds h_t^l) compounds relu activations over an
+    # episode until every cell's loss goes to NaN (CartPole at 38-86k steps, Asterix
+    # at 630k); with forward connections off, or LayerNorm on, it never did
+    # (experiments/FINDINGS.md section 2, `python -m experiments.sweeps stability`).
+    # A departure from the seed's cell: AD's normalisation. preset=paper keeps the seed's.
+    ("lf", "cpu"): dict(_CPU_LF, layer_norm=True),
     # AD's attention reads the whole cell input through 8 heads: ~5x the MACs of
     # an LF cell of the same width, so the cpu preset narrows it and trains half as often.
     # Cell by cell, not fused: for AD the fused update measured slower (update at
