@@ -32,6 +32,7 @@ class Sweep:
     question: str
     base: dict
     runs: dict  # run name -> overrides on top of base
+    curve_at: tuple[int, ...] = ()  # env steps the report reads the training return at; () = 25/50/75/100%
 
 
 # dqn_minatar's own settings, for moving the matched MLP DQN onto them one at a time
@@ -83,7 +84,7 @@ SWEEPS = {
                 learning_starts=20_000,
             ),
             "mlp-cpu": dict(agent="dqn"),
-            "lf-cpu": dict(agent="lf"),
+            "lf-cpu": dict(agent="lf", layer_norm=False),  # the v1 cpu preset's cell
             # LayerNorm in every LF cell (AD's normalisation; PQN's MLPs learn MinAtar with it)
             "lf-cpu-layernorm": dict(agent="lf", layer_norm=True),
             # and dqn_minatar's update count: batch 32 every env step (16 updates per vectorised step)
@@ -93,6 +94,7 @@ SWEEPS = {
             "mlp-cpu-layernorm": dict(agent="dqn", layer_norm=True),
             "ad-cpu": dict(agent="ad"),
         },
+        curve_at=(100_000, 200_000, 300_000, 400_000, 500_000, 600_000, 1_000_000),
     ),
     "stability": Sweep(
         "stability",
@@ -206,22 +208,24 @@ def run_one(sweep: Sweep, run: str) -> str:
 # ---------------------------------------------------------------------------
 
 
-def _curve(out: Path, num_seeds: int, fractions=(0.25, 0.5, 0.75, 1.0)) -> list[str]:
-    """Training return (mean over seeds of the episodes in the 5% of steps before each point)."""
+def _curve(out: Path, num_seeds: int, points: tuple[int, ...]) -> list[str]:
+    """Training return at each of ``points`` (env steps): the mean over seeds of the episodes
+    that ended in the 5% of the run's steps before it."""
     from lfjax.run import read_metrics
     from lfjax.train import tail_return
 
     if not (out / "metrics.csv").is_file():
-        return ["-"] * len(fractions)
+        return ["-"] * len(points)
     try:
         m = read_metrics(out / "metrics.csv", num_seeds)
     except (ValueError, IndexError):
-        return ["-"] * len(fractions)
+        return ["-"] * len(points)
     total = json.loads((out / "config.json").read_text())["total_steps"]
-    n_chunks = max(1, round(total / max(1, int(m["env_steps"][0, 0]))))
+    chunk = max(1, int(m["env_steps"][0, 0]))
+    n_chunks = max(1, round(total / chunk))
     cols = []
-    for f in fractions:
-        upto = int(round(f * n_chunks))
+    for step in points:
+        upto = int(round(step / chunk))
         if upto > m["episodes"].shape[1] or upto < 1:
             cols.append("-")
             continue
@@ -232,11 +236,16 @@ def _curve(out: Path, num_seeds: int, fractions=(0.25, 0.5, 0.75, 1.0)) -> list[
     return cols
 
 
+def _points(sweep: Sweep) -> tuple[int, ...]:
+    total = sweep.base["total_steps"]
+    return sweep.curve_at or tuple(int(f * total) for f in (0.25, 0.5, 0.75, 1.0))
+
+
 def sweep_section(sweep: Sweep) -> list[str]:
     lines = [f"## {sweep.name}", "", sweep.question, "", f"Base: `{_kv(sweep.base)}`", ""]
+    at = " / ".join(f"{p // 1000:,}k" for p in _points(sweep))
     lines += [
-        "| run | overrides | train return at 25% / 50% / 75% / 100% | train per seed | eval (eps 0.05) "
-        "| greedy | status | wall |",
+        f"| run | overrides | train return at {at} | train per seed | eval (eps 0.05) | greedy | status | wall |",
         "|---|---|---|---|---|---|---|---|",
     ]
     for run, over in sweep.runs.items():
@@ -258,9 +267,18 @@ def sweep_section(sweep: Sweep) -> list[str]:
             status = json.loads((out / "diverged.json").read_text())["message"]
         elif (out / "metrics.csv").is_file():
             status = "running or interrupted"
-        curve = " / ".join(_curve(out, n)) if out.is_dir() else "-"
+        curve = " / ".join(_curve(out, n, _points(sweep))) if out.is_dir() else "-"
+        if status == "running or interrupted":
+            status = f"at {_steps_done(out):,} steps (running, or stopped there)"
         lines.append(f"| {run} | `{_kv(over)}` | {curve} | {tr} | {ev} | {gr} | {status} | {wall} |")
     return lines + [""]
+
+
+def _steps_done(out: Path) -> int:
+    with open(out / "metrics.csv") as f:
+        last = f.read().strip().splitlines()[-1]
+    header = open(out / "metrics.csv").readline().strip().split(",")
+    return int(float(last.split(",")[header.index("env_steps")])) if not last.startswith(header[0] + ",") else 0
 
 
 def _kv(d: dict) -> str:
