@@ -235,14 +235,35 @@ PRESET_OVERRIDES: dict[tuple[str, str], dict] = {
 }
 
 
-# The cpu preset for classic control (CartPole, Acrobot, MountainCar): one set
-# of values for the family, picked by env and overridden by any key given.
-# Filled in below from the committed sweep (experiments/PRESETS.md).
+# The cpu preset for classic control (CartPole, Acrobot, MountainCar): one set of
+# values for the family, the same for every task in it, picked by env and
+# overridden by any key given. Where they come from: the AD reference's released
+# script (lr 2.5e-4, target copied every 1000 env steps, epsilon to 0.01 over 10%
+# of the run after learning starts, double Q); CleanRL's CartPole DQN (batch 128,
+# learning starts at 10k, a small replay); 4 envs instead of MinAtar's 16 so that an
+# episode of 500 steps is not spread over too few updates; LayerNorm in the LF cell
+# (the stability fix, see PRESET_OVERRIDES). The replay ratio (32 samples per env
+# step) and the target period were chosen by `python -m experiments.sweeps
+# classic-preset` (experiments/SWEEPS.md, FINDINGS.md section 3).
+_CLASSIC = dict(
+    num_envs=4,
+    layers=(128, 64, 64),
+    lr=2.5e-4,
+    batch_size=128,
+    train_every=4,
+    buffer_size=50_000,
+    learning_starts=10_000,
+    target_update_every=1_000,
+    eps_end=0.01,
+    eps_fraction=0.1,
+    double_q=True,
+)
 _CPU_CLASSIC: dict[str, dict] = {
-    "lf": {},
-    "ad": {},
-    "dqn": {},
-    "dqn_minatar": {},
+    "lf": dict(_CLASSIC, layer_norm=True),
+    # AD keeps its own cell (LayerNorm on) and, as on MinAtar, narrower cells
+    "ad": dict(_CLASSIC, layers=(64, 48, 48)),
+    "dqn": dict(_CLASSIC),
+    "dqn_minatar": {},  # needs an image: refused on classic control
 }
 
 

@@ -50,3 +50,27 @@ def test_tail_return_weighs_episodes_not_chunks():
     np.testing.assert_allclose(tail_return(episodes, return_mean)[0], 2.0)
     # the jax version agrees
     np.testing.assert_allclose(tail_return(jnp.asarray(episodes), jnp.asarray(return_mean), 0.5)[0], got[0])
+
+
+def test_presets_are_picked_by_task_family_and_overridden_by_keys():
+    from lfjax.config import PRESET_OVERRIDES, make_config, preset_overrides
+    from lfjax.env_names import env_family
+
+    assert env_family("breakout") == "minatar" and env_family("Asterix-MinAtar") == "minatar"
+    assert env_family("cartpole") == "classic" and env_family("MountainCar-v0") == "classic"
+    classic = {g: make_config(env=g, agent="lf") for g in ("cartpole", "acrobot", "mountain_car")}
+    minatar = {g: make_config(env=g, agent="lf") for g in ("breakout", "asterix", "seaquest")}
+    # one set of values per family: every task of a family resolves to the same settings
+    assert len({dataclasses_replace_env(c) for c in classic.values()}) == 1
+    assert len({dataclasses_replace_env(c) for c in minatar.values()}) == 1
+    assert classic["cartpole"].num_envs == preset_overrides("lf", "cpu", "classic")["num_envs"] != 16
+    assert minatar["breakout"].num_envs == PRESET_OVERRIDES[("lf", "cpu")]["num_envs"] == 16
+    assert classic["cartpole"].layer_norm and minatar["breakout"].layer_norm  # the stability fix, both families
+    assert make_config(env="cartpole", agent="lf", num_envs=8).num_envs == 8  # a key always wins
+    assert make_config(env="cartpole", agent="lf", preset="paper").num_envs == 1  # the paper preset is not per family
+
+
+def dataclasses_replace_env(cfg):
+    import dataclasses
+
+    return dataclasses.replace(cfg, env="-").to_json()
