@@ -257,11 +257,13 @@ _CLASSIC = dict(
     eps_end=0.01,
     eps_fraction=0.1,
     double_q=True,
+    act_on="mean",  # as on MinAtar (see _CPU_LF)
+    layer_update="fused",
 )
 _CPU_CLASSIC: dict[str, dict] = {
     "lf": dict(_CLASSIC, layer_norm=True),
     # AD keeps its own cell (LayerNorm on) and, as on MinAtar, narrower cells
-    "ad": dict(_CLASSIC, layers=(64, 48, 48)),
+    "ad": dict(_CLASSIC, layers=(64, 48, 48), layer_update="loop"),
     "dqn": dict(_CLASSIC),
     "dqn_minatar": {},  # needs an image: refused on classic control
 }

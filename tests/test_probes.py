@@ -23,6 +23,9 @@ PROBE_CFG = dict(
     eps_start=1.0,
     eps_end=1.0,  # uniform behaviour: the probe's Q* does not depend on it
     sticky_prob=0.0,
+    # the seed's cell: the probes check the harness's targets (bootstrapping, truncation,
+    # context resets), and in this budget the LayerNorm cell approaches Q* only to ~0.17
+    layer_norm=False,
 )
 
 
