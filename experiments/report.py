@@ -21,7 +21,7 @@ from experiments.definitions import BUDGETS, EXPERIMENTS, MINATAR_GAMES, runs_of
 
 DEFAULT_ROOT = Path(__file__).resolve().parent / "results"
 PROTOCOL = (
-    "protocol v2. MinAtar protocol (sticky actions 0.1, no episode cap; Freeway's 2500-step clock; gym's limits for "
+    "v2. MinAtar protocol (sticky actions 0.1, no episode cap; Freeway's 2500-step clock; gym's limits for "
     "classic control). Epsilon anneals linearly over `eps_fraction x total_steps` env steps starting at the first "
     "update (the AD reference's schedule). Two metrics per seed: **train**, the paper's: the mean return of the "
     "training episodes completed in the last 5% of env steps (epsilon at its floor), compared with the paper's "
@@ -302,6 +302,12 @@ def write_report(root: Path = DEFAULT_ROOT, md_path: Path | None = None) -> Path
                 if plot_per_cell(runs, exp.per_cell_games, "lf", pc, "LF: each cell alone and means of cells 0..i"):
                     figs.append(os.path.relpath(pc, md_path.parent))
             body += experiment_section(root, name, budget, figs)
+    if len(body) == 6:  # the header only: no experiment has a run yet
+        body += [
+            "No experiment has run on this protocol yet (`python -m experiments.run NAME budget=cpu`). The runs of the",
+            "earlier protocol are in `results/v1/RESULTS.md`; the diagnostic sweeps in `SWEEPS.md` and `FINDINGS.md`.",
+            "",
+        ]
     md_path.write_text("\n".join(body))
     print(f"experiments: wrote {md_path}", flush=True)
     return md_path
