@@ -88,6 +88,12 @@ def test_hyper_defaults_are_the_config():
 
 TINY = [
     "env=cartpole",
+    # Exact equality across device groupings holds only while float32 rounding (a
+    # device's block of runs is a smaller batch, reduced in another order) flips no
+    # action; LayerNorm's reductions make a flip likelier, and one flip parts the
+    # trajectories (README, Sweeps: what sharding guarantees). The seed's cell keeps
+    # these short runs inside that regime.
+    "layer_norm=false",
     "total_steps=1600",
     "layers=[6,4]",
     "num_envs=4",
