@@ -93,7 +93,8 @@ SWITCHES = [
 
 @pytest.mark.parametrize("switch", SWITCHES, ids=lambda s: next(iter(s)))
 def test_every_switch_changes_the_computation(switch):
-    base = dict(agent="lf", layers=(6, 5, 4), forward_connections=True)
+    # from the seed's cell (the cpu preset turns layer_norm on), each switch flipped alone
+    base = dict(agent="lf", layers=(6, 5, 4), forward_connections=True, layer_norm=False)
     x = jax.random.normal(jax.random.key(3), (5,))
     outs = []
     for cfg in (tiny_cfg(**base), tiny_cfg(**dict(base, **switch))):

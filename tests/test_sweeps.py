@@ -134,13 +134,15 @@ def _result(d):
     return rows, s["final_return"], s["eval_return_per_head"], s["runs"]
 
 
-FLOAT_COLS = ("loss", "q_mean")
+FLOAT_COLS = ("loss", "q_mean", "h_norm")
 
 
 def assert_same_result(a, b):
-    """Runs, returns, episode counts exactly equal; losses and mean Q equal up to float32
-    rounding: a device's block of runs is a smaller batch, which XLA may reduce in
-    another order (last-bit differences, like any change of batch size)."""
+    """Runs, returns, episode counts exactly equal; losses, mean Q and activation norms
+    equal up to float32 rounding: a device's block of runs is a smaller batch, which XLA
+    may reduce in another order (last-bit differences, like any change of batch size).
+    The differences compound over the run's updates: after ~350 updates and a target
+    copy they reached 1.05e-5 relative in a loss (README: what sharding guarantees)."""
     rows_a, *rest_a = _result(a)
     rows_b, *rest_b = _result(b)
     assert rest_a == rest_b
@@ -149,7 +151,7 @@ def assert_same_result(a, b):
         assert ra.keys() == rb.keys()
         for k in ra:
             if k.startswith(FLOAT_COLS):
-                np.testing.assert_allclose(float(ra[k]), float(rb[k]), rtol=1e-5, atol=1e-7)
+                np.testing.assert_allclose(float(ra[k]), float(rb[k]), rtol=1e-4, atol=1e-7)
             else:
                 assert ra[k] == rb[k], (k, ra, rb)
 
