@@ -73,9 +73,11 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from lfjax import config
 from lfjax.cells import CellSpec, cell_apply, pad_cell
 from lfjax.config import (
     ConfigError,
+    _check,
     _parse_bool,
     _parse_float,
     _parse_int,
@@ -189,13 +191,7 @@ def make_classify_config(overrides: dict | None = None, **kwargs) -> ClassifyCon
 
 
 def _check_choice(key: str, value) -> None:
-    if value not in CHOICES[key]:
-        raise ConfigError(f"{key}={value!r} is not accepted; choose one of: {', '.join(CHOICES[key])}")
-
-
-def _check(cond: bool, msg: str) -> None:
-    if not cond:
-        raise ConfigError(msg)
+    config._check_choice(key, value, CHOICES)
 
 
 def validate(cfg: ClassifyConfig) -> None:

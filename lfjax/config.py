@@ -429,9 +429,9 @@ def make_config(overrides: dict | None = None, **kwargs) -> Config:
     return cfg
 
 
-def _check_choice(key: str, value) -> None:
-    if value not in CHOICES[key]:
-        raise ConfigError(f"{key}={value!r} is not accepted; choose one of: {', '.join(CHOICES[key])}")
+def _check_choice(key: str, value, choices: dict = CHOICES) -> None:
+    if value not in choices[key]:
+        raise ConfigError(f"{key}={value!r} is not accepted; choose one of: {', '.join(choices[key])}")
 
 
 def _check(cond: bool, msg: str) -> None:
