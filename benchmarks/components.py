@@ -45,9 +45,10 @@ def main(argv=None) -> dict:
     )
     dqn = make_agent(make_config(layers=layers, batch_size=args.batch, agent="dqn"), spec)
     ns = lf.net_spec(cfg, spec.obs_dim, spec.num_actions)
-    p = agent.init(jax.random.key(0))
-    o = vmap_agent.init_opt(p)  # the stacked layout (vmap and loop); fused keeps its own
-    fo = fused_agent.init_opt(p)
+    p = vmap_agent.init(jax.random.key(0))  # the stacked layout (vmap)
+    o = vmap_agent.init_opt(p)
+    pc = fused_agent.init(jax.random.key(0))  # per cell (loop and fused): the same values
+    fo = fused_agent.init_opt(pc)
     b = fake_batch(agent, spec, args.batch, 1)
     ctx = lf.sampled_context(p, ns, b, "stored")
     x = b.obs[:, -1].astype(jnp.float32)
@@ -58,14 +59,14 @@ def main(argv=None) -> dict:
         "lf network forward": (jax.jit(lambda p: jax.vmap(network_step, (None, None, 0, 0))(p, ns, ctx, x).q), (p,)),
         "lf prepare (3 forwards)": (jax.jit(lambda p: lf.prepare(p, p, ns, b, 0.99, True, "stored")), (p,)),
         "lf local grads, vmap (padded)": (jax.jit(lambda p: lf.local_grads(p, ns, u, a, y, "mse")), (p,)),
-        "lf local grads, loop (own widths)": (jax.jit(lambda p: lf.local_grads_unpadded(p, ns, u, a, y, "mse")), (p,)),
+        "lf local grads, loop (own widths)": (jax.jit(lambda p: lf.local_grads_unpadded(p, ns, u, a, y, "mse")), (pc,)),
         "lf update, layer_update=vmap": (updates_in_scan(vmap_agent, b, SCAN), (p, o)),
-        "lf update, layer_update=loop": (updates_in_scan(loop_agent, b, SCAN), (p, o)),
+        "lf update, layer_update=loop": (updates_in_scan(loop_agent, b, SCAN), (pc, fo)),
         "lf fused grads (prepare + grads)": (
             jax.jit(lambda p: lf.fused_grads(p, p, ns, b, 0.99, True, "stored", "mse")),
-            (p,),
+            (pc,),
         ),
-        "lf update, layer_update=fused": (updates_in_scan(fused_agent, b, SCAN), (p, fo)),
+        "lf update, layer_update=fused": (updates_in_scan(fused_agent, b, SCAN), (pc, fo)),
         "dqn update (matched)": (updates_in_scan(dqn, b, SCAN), (pd, od)),
     }
     res = dict(

@@ -16,6 +16,7 @@ import json
 import os
 import platform
 import socket
+import sys
 import time
 from pathlib import Path
 
@@ -23,6 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from benchmarks import anchors
 from lfjax import envs
 from lfjax.accounting import accounting
 from lfjax.agents import lf as lf_mod
@@ -66,17 +68,20 @@ def memory_bandwidth(mbytes=64, repeats=10):
 
 
 def fake_batch(agent, spec, batch, seq_len):
-    k = jax.random.split(jax.random.key(1), 6)
+    k = jax.random.split(jax.random.key(1), 7)
     b, s = batch, seq_len
-    obs = (jax.random.uniform(k[0], (b, s, spec.obs_dim)) < 0.1).astype(spec.obs_dtype)
+    obs, next_obs = ((jax.random.uniform(k_o, (b, s, spec.obs_dim)) < 0.1).astype(spec.obs_dtype) for k_o in k[:2])
     return Transition(
         obs=obs,
-        action=jax.random.randint(k[1], (b, s), 0, spec.num_actions),
-        reward=jax.random.normal(k[2], (b, s)),
-        terminated=jax.random.bernoulli(k[3], 0.05, (b, s)),
-        next_obs=obs,
+        action=jax.random.randint(k[2], (b, s), 0, spec.num_actions),
+        reward=jax.random.normal(k[3], (b, s)),
+        terminated=jax.random.bernoulli(k[4], 0.05, (b, s)),
+        # Not obs itself: with next_obs == obs, XLA shares the online net's
+        # forward over s_t and s_t+1 in DQN's update (the same input, the same
+        # weights), which no real batch allows; LF's differ by their context.
+        next_obs=next_obs,
         is_first=jax.random.bernoulli(k[4], 0.05, (b, s)),
-        context=None if agent.context_shape is None else jnp.abs(jax.random.normal(k[5], (b, s, *agent.context_shape))),
+        context=None if agent.context_shape is None else jnp.abs(jax.random.normal(k[6], (b, s, *agent.context_shape))),
     )
 
 
@@ -250,10 +255,117 @@ def bench_env_alone(name, num_envs=16, steps=2000):
     return dict(env=name, num_envs=num_envs, env_steps_per_s=steps * num_envs / med)
 
 
+BASELINE_SCRIPT = """
+import json, sys
+from benchmarks.throughput import bench_train
+from lfjax.config import make_config
+env, tiny = sys.argv[1], json.loads(sys.argv[2])
+cfg = make_config(agent="lf", env=env, progress=False, **tiny)
+if not tiny:
+    cfg = make_config(dict(cfg.to_dict(), log_interval=8_000))
+print(json.dumps(bench_train(cfg, chunks=1)))
+"""
+
+
+def baseline_train(commit: str, env: str, tiny: dict) -> dict:
+    """LF's training row (its own cpu preset) at an earlier commit, from a temporary
+    git worktree, in a subprocess: the same sitting as today's row beside it."""
+    import subprocess
+    import tempfile
+
+    repo = Path(__file__).resolve().parent.parent
+    with tempfile.TemporaryDirectory() as tmp:
+        wt = Path(tmp) / "baseline"
+        subprocess.run(
+            ["git", "-C", str(repo), "worktree", "add", "--detach", str(wt), commit], check=True, capture_output=True
+        )
+        try:
+            sha = subprocess.run(
+                ["git", "-C", str(wt), "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=True
+            ).stdout.strip()
+            proc = subprocess.run(
+                [sys.executable, "-c", BASELINE_SCRIPT, env, json.dumps(tiny)],
+                cwd=wt,
+                env=dict(os.environ, PYTHONPATH=str(wt)),
+                capture_output=True,
+                text=True,
+                check=False,
+            )
+        finally:
+            subprocess.run(["git", "-C", str(repo), "worktree", "remove", "--force", str(wt)], capture_output=True)
+    if proc.returncode != 0:
+        raise RuntimeError(f"baseline {commit} failed: {proc.stderr.strip().splitlines()[-1:]}")
+    row = json.loads(proc.stdout.strip().splitlines()[-1])
+    row.update(layer_update=f"fused @ {sha} (baseline)", baseline=sha)
+    return row
+
+
+AD_REF = dict(
+    agent="ad",
+    env="breakout",
+    num_envs=1,
+    layers=(128, 96, 96),
+    batch_size=512,
+    context="burn_in",
+    context_len=10,
+    train_every=2,
+    learning_starts=2000,
+    total_steps=40_000,
+    log_interval=1000,
+    progress=False,
+)
+# (label, lfjax overrides on AD_REF, which anchor, its arguments). The rows
+# that share an anchor setting are timed right before it.
+ANCHOR_ROWS = (
+    ("ad reference settings (batch 512, burn-in 10)", {}, "ad", dict(batch=512, short=1400, long=2600)),
+    ("ad reference settings, stored activations", dict(context="stored"), "ad", dict(batch=512, short=1400, long=2600)),
+    ("ad reference settings at batch 32", dict(batch_size=32), "ad", dict(batch=32, short=2000, long=6000)),
+    (
+        "dqn_minatar paper settings, torch 1 thread",
+        dict(agent="dqn_minatar", batch_size=32, train_every=1),
+        "dqn",
+        dict(threads=1, short=8000, long=18000),
+    ),
+    (
+        "dqn_minatar paper settings, torch 2 threads",
+        dict(agent="dqn_minatar", batch_size=32, train_every=1),
+        "dqn",
+        dict(threads=2, short=8000, long=18000),
+    ),
+)
+
+
+def bench_anchors(rows=ANCHOR_ROWS):
+    """lfjax's rows and the anchors' in one sitting: ``(rows, None)``, or ``([], reason)``
+    when the anchors are not installed (:mod:`benchmarks.anchors`)."""
+    found, why = anchors.find()
+    if found is None:
+        print(f"anchors: skipped: {why}", flush=True)
+        return [], why
+    out, measured = [], {}
+    for label, over, kind, args in rows:
+        r = bench_train(make_config(dict(AD_REF, **over)), chunks=1)
+        key = (kind, tuple(sorted(args.items())))
+        if key not in measured:  # the anchor right after the first lfjax row of its setting
+            a = anchors.ad_reference(found, **args) if kind == "ad" else anchors.minatar_dqn(found, **args)
+            measured[key] = a["env_steps_per_s"] if kind == "ad" else a["frames_per_s"]
+            print(a, flush=True)
+        r.update(label=label, anchor=kind, anchor_env_steps_per_s=measured[key])
+        r["ratio"] = r["env_steps_per_s"] / r["anchor_env_steps_per_s"]
+        out.append(r)
+        print(r, flush=True)
+    return out, None
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="tiny sizes: checks the benchmark runs")
     ap.add_argument("--out", default=str(Path(__file__).parent))
+    ap.add_argument(
+        "--baseline",
+        metavar="COMMIT",
+        help="also time LF's training rows at COMMIT (a git worktree), in this sitting, beside today's",
+    )
     args = ap.parse_args(argv)
     q = args.quick
     rep = 2 if q else 5
@@ -320,6 +432,9 @@ def main(argv=None):
                 cfg = make_config(dict(cfg.to_dict(), log_interval=8_000))
             res["train"].append(bench_train(cfg, chunks=1))
             print(res["train"][-1], flush=True)
+            if args.baseline and agent == "lf" and lu == "fused":
+                res["train"].append(baseline_train(args.baseline, env, tiny))
+                print(res["train"][-1], flush=True)
     res["env_alone"] = [
         bench_env_alone(e, steps=200 if q else 2000) for e in (("breakout",) if q else ("breakout", "seaquest"))
     ]
@@ -354,39 +469,9 @@ def main(argv=None):
     sa["speedup"] = sa["vmapped_steps_per_s"] / sa["one_seed_steps_per_s"]
     print(sa, flush=True)
 
-    # 6. against the anchors (DESIGN 4)
+    # 6. against the anchors (DESIGN 4), run here, one after the other with lfjax's rows
     if not q:
-        anchors = []
-        ad_ref = dict(
-            agent="ad",
-            env="breakout",
-            num_envs=1,
-            layers=(128, 96, 96),
-            batch_size=512,
-            context="burn_in",
-            context_len=10,
-            train_every=2,
-            learning_starts=2000,
-            total_steps=40_000,
-            log_interval=1000,
-            progress=False,
-        )
-        for label, over, anchor in (
-            ("ad reference settings (batch 512, burn-in 10)", {}, 11.5),
-            ("ad reference settings, stored activations", dict(context="stored"), 11.5),
-            ("ad reference settings at batch 32", dict(batch_size=32), 54.0),
-            (
-                "dqn_minatar paper settings",
-                dict(agent="dqn_minatar", batch_size=32, train_every=1, log_interval=1000),
-                316.0,
-            ),
-        ):
-            cfg = make_config(dict(ad_ref, **over))
-            r = bench_train(cfg, chunks=1)
-            r.update(label=label, anchor_env_steps_per_s=anchor, ratio=r["env_steps_per_s"] / anchor)
-            anchors.append(r)
-            print(r, flush=True)
-        res["anchors"] = anchors
+        res["anchors"], res["anchors_skipped"] = bench_anchors()
 
     # 7. a 16-point sweep sharded over 1 vs 4 forced host devices (a subprocess: XLA_FLAGS)
     from benchmarks import sweep_devices
@@ -487,23 +572,22 @@ def render_md(res, json_name):
                 f"{r['first_chunk_s_incl_compile']:.1f} |"
             )
         lines += ["", f"Speedup 4 over 1 device: {sd['speedup_4_over_1']:.2f}x"]
-    if "anchors" in res:
+    lines += ["", "## Against the anchors, measured in this sitting (DESIGN 4)", ""]
+    if res.get("anchors"):
+        names = {"ad": "AD reference (ad-paper 45a5b96)", "dqn": "MinAtar DQN (PyTorch)"}
         lines += [
+            "Each anchor ran right after the first lfjax row of its setting (`benchmarks/anchors.py`).",
             "",
-            "## Against the anchors (DESIGN 4)",
-            "",
-            "| setting | env steps/s | anchor | ratio |",
-            "|---|---|---|---|",
+            "| setting | lfjax env steps/s | anchor | anchor env steps/s | ratio |",
+            "|---|---|---|---|---|",
         ]
         for r in res["anchors"]:
             lines.append(
-                f"| {r['label']} | {r['env_steps_per_s']:.1f} | {r['anchor_env_steps_per_s']} | {r['ratio']:.2f}x |"
+                f"| {r['label']} | {r['env_steps_per_s']:.1f} | {names[r['anchor']]} | "
+                f"{r['anchor_env_steps_per_s']:.1f} | {r['ratio']:.2f}x |"
             )
-        lines += [
-            "",
-            "The return of stored activations against burn-in (AD, CartPole, 3 seeds): the `context` "
-            "experiment, `experiments/RESULTS.md` (`python -m experiments.run context budget=cpu`).",
-        ]
+    else:
+        lines.append(f"Skipped: {res.get('anchors_skipped') or 'not run (--quick)'}.")
     lines += render_targets(res)
     return "\n".join(lines) + "\n"
 
@@ -511,25 +595,30 @@ def render_md(res, json_name):
 # What limits each missed target, as measured (benchmarks/NOTES.md has the detail).
 LIMITS = {
     "lf_update": (
-        "The 4/3 floor assumes an LF cell needs no input gradient; but the LF cell's attention "
-        "w = tanh(W_q h + b) is a function of h, so its own backward runs an input gradient through W_q "
-        "(the larger part of a cell's MACs). Counted that way the LF update and the matched DQN update "
-        "have about the same MACs (the update table's MMACs column), and LF runs three cells' worth of "
-        "smaller products, slices of the padded stack and three optimiser steps where DQN runs one."
+        "The LF update does the matched DQN's MACs (the update table's MMACs column) but in a chain: "
+        "the targets' forward over s_t+1 needs every cell's h_t from the forward over s_t, so its "
+        "products run one after another where DQN's three forwards are independent and share the two "
+        "cores; and each cell adds its own small ops (the per-action tanh heads, LayerNorm, an optimiser "
+        "step). On one core the gap narrows (python -m benchmarks.components under taskset -c 0)."
     ),
-    "mfu": "See the update table: the LF update's many small products (per cell, per action head).",
-    "seeds": (
-        "On 2 cores one seed of the tiny run already keeps the machine busy: acting alone (the env, "
-        "the acting forward, replay writes, no updates) scales by only the factor in the line above, "
-        "and vmapping can remove per-op overhead, not compute. The 4x would need a run whose one-seed "
-        "time is mostly overhead."
-    ),
-    "ad_b32": (
+    "train": "The update is ~90% of a training step at the cpu preset; see the update row.",
+    "ad": (
         "AD's update at batch 32 spends about half its time in the Adam step over its ~1.9M "
-        "parameters, which is memory-bound (see the memory bandwidth above: every step reads and "
-        "writes parameters, gradients and both moments), and acting one env at a time reads every "
-        "parameter per env step (python -m benchmarks.components --agent ad --layers 128,96,96 --batch 32)."
+        "parameters, which is memory-bound (see the memory bandwidth above), and acting one env at a "
+        "time reads every parameter per env step (python -m benchmarks.components --agent ad "
+        "--layers 128,96,96 --batch 32)."
     ),
+    "dqn_minatar": "One env, one update of 32 per env step: per-op dispatch of a small conv net.",
+    "baseline": "See the update row: the update is most of a training step.",
+}
+
+# issue 15: (anchor row label, required ratio)
+ANCHOR_TARGETS = {
+    "ad reference settings (batch 512, burn-in 10)": 3,
+    "ad reference settings, stored activations": 4,
+    "ad reference settings at batch 32": 4,
+    "dqn_minatar paper settings, torch 1 thread": 4,
+    "dqn_minatar paper settings, torch 2 threads": 4,
 }
 
 
@@ -545,30 +634,37 @@ def targets(res) -> list[dict]:
         best = max((v, k) for k, v in ratio.items() if k.startswith("stored_") and k.endswith(f"_batch{b}"))
         add(
             "lf_update",
-            f"LF update >= 1.2x matched DQN, stored, batch {b}",
+            f"LF update >= 1.0x matched DQN, stored, batch {b}",
             f"{best[0]:.2f}x ({best[1].split('_')[1]})",
-            best[0] >= 1.2,
+            best[0] >= 1.0,
         )
-    big = max(r["batch"] for r in res["update"])
-    mfu = max(
-        (r["mfu"], r["layer_update"])
-        for r in res["update"]
-        if r["agent"] == "lf" and r["context"] == "stored" and r["batch"] == big
-    )
-    add("mfu", f"LF update MFU >= 50% at batch {big}", f"{100 * mfu[0]:.0f}% ({mfu[1]})", mfu[0] >= 0.5)
-    sc = res["seed_scaling"][-1]
-    add("seeds", f"{sc['seeds']} vmapped seeds >= 4x sequential", f"{sc['speedup']:.2f}x", sc["speedup"] >= 4)
+    train = [r for r in res["train"] if not r.get("baseline")]
+    for env in dict.fromkeys(r["env"] for r in train):
+        rows = {(r["agent"], r["layer_update"]): r["env_steps_per_s"] for r in train if r["env"] == env}
+        lf_best = max((v, lu) for (a, lu), v in rows.items() if a == "lf")
+        dqn = rows.get(("dqn", "-"))
+        if dqn:
+            add(
+                "train",
+                f"LF training >= 1.0x DQN, cpu preset, {env}",
+                f"{lf_best[0] / dqn:.2f}x ({lf_best[1]})",
+                lf_best[0] >= dqn,
+            )
+        base = [r for r in res["train"] if r.get("baseline") and r["env"] == env]
+        if base:
+            now = rows[("lf", "fused")]
+            add(
+                "baseline",
+                f"LF training >= 2x commit {base[0]['baseline']}, cpu preset, {env}",
+                f"{now / base[0]['env_steps_per_s']:.2f}x ({now:.0f} against {base[0]['env_steps_per_s']:.0f})",
+                now >= 2 * base[0]["env_steps_per_s"],
+            )
     for r in res.get("anchors", []):
-        key, need = {
-            "ad reference settings (batch 512, burn-in 10)": ("ad_ref", 2),
-            "ad reference settings, stored activations": ("ad_ref", 2),
-            "ad reference settings at batch 32": ("ad_b32", 4),
-            "dqn_minatar paper settings": ("dqn_minatar", 2),
-        }[r["label"]]
+        need = ANCHOR_TARGETS[r["label"]]
         add(
-            key,
-            f"{r['label']} >= {need}x {r['anchor_env_steps_per_s']}",
-            f"{r['env_steps_per_s']:.1f} env steps/s, {r['ratio']:.2f}x",
+            "ad" if r["anchor"] == "ad" else "dqn_minatar",
+            f"{r['label']} >= {need}x the anchor",
+            f"{r['env_steps_per_s']:.1f} against {r['anchor_env_steps_per_s']:.1f} env steps/s, {r['ratio']:.2f}x",
             r["ratio"] >= need,
         )
     return out
@@ -576,7 +672,7 @@ def targets(res) -> list[dict]:
 
 def render_targets(res) -> list[str]:
     rows = targets(res)
-    lines = ["", "## Targets (issue 4)", "", "| target | measured | met |", "|---|---|---|"]
+    lines = ["", "## Targets (issue 15)", "", "| target | measured | met |", "|---|---|---|"]
     lines += [f"| {t['target']} | {t['measured']} | {'yes' if t['met'] else '**no**'} |" for t in rows]
     missed = list(dict.fromkeys(t["key"] for t in rows if not t["met"]))
     if missed:

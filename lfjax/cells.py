@@ -50,7 +50,11 @@ def init_cell(key: jax.Array, d_in: int, width: int, spec: CellSpec) -> dict:
         "b_in": jnp.zeros((width,), jnp.float32),
     }
     if spec.attention == "lf":
-        p["w_q"] = _lecun(k_a, (a, width, width), width)
+        # Stored input-major, [W_in, A, W_out], so that a batch of h [B, W] meets
+        # it as one [B, W] x [W, A*W] matmul whose output needs no transpose;
+        # drawn as [A, W_out, W_in] and transposed, so the initial values are
+        # those of earlier lfjax versions.
+        p["w_q"] = jnp.transpose(_lecun(k_a, (a, width, width), width), (2, 0, 1))
         p["b_q"] = jnp.zeros((a, width), jnp.float32)
     else:
         h = spec.num_heads
@@ -71,7 +75,7 @@ def pad_cell(p: dict, d_in_max: int, w_max: int) -> dict:
         "b_in": jnp.pad(p["b_in"], (0, dw)),
     }
     if "w_q" in p:
-        out["w_q"] = jnp.pad(p["w_q"], ((0, 0), (0, dw), (0, dw)))
+        out["w_q"] = jnp.pad(p["w_q"], ((0, dw), (0, 0), (0, dw)))
         out["b_q"] = jnp.pad(p["b_q"], ((0, 0), (0, dw)))
     if "w_z1" in p:
         out["w_z1"] = jnp.pad(p["w_z1"], ((0, dd), (0, 0), (0, dw)))
@@ -86,7 +90,7 @@ def unpad_cell(p: dict, d_in: int, width: int) -> dict:
     """The inverse of :func:`pad_cell`: one cell's arrays at its own shapes."""
     out = {"w_in": p["w_in"][:d_in, :width], "b_in": p["b_in"][:width]}
     if "w_q" in p:
-        out["w_q"] = p["w_q"][:, :width, :width]
+        out["w_q"] = p["w_q"][:width, :, :width]
         out["b_q"] = p["b_q"][:, :width]
     if "w_z1" in p:
         out["w_z1"] = p["w_z1"][:d_in, :, :width]
@@ -146,7 +150,7 @@ def cell_apply(p: dict, u: jax.Array, spec: CellSpec, out_mask: jax.Array | None
 
     if spec.attention == "lf":
         # One tanh layer per action: w_a = tanh(W_q^a h + b_a); Q_a = <w_a, h>.
-        w = jnp.tanh(jnp.einsum("aij,j->ai", p["w_q"], h) + p["b_q"])
+        w = jnp.tanh(jnp.einsum("j,jai->ai", h, p["w_q"]) + p["b_q"])
     else:
         # AD: per-head query/key from the cell input; W = z2^T z1 summed over heads.
         z1 = jnp.einsum("d,dhw->hw", u, p["w_z1"])

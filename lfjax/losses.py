@@ -34,7 +34,10 @@ def double_q_target(r_t: jax.Array, discount_t: jax.Array, q_t_value: jax.Array,
 def td_error(q_tm1: jax.Array, a_tm1: jax.Array, target_tm1: jax.Array) -> jax.Array:
     """``target - q_tm1[a_tm1]`` with the target held constant."""
     chex.assert_rank([q_tm1, a_tm1, target_tm1], [1, 0, 0])
-    return jax.lax.stop_gradient(target_tm1) - q_tm1[a_tm1]
+    # A one-hot product, not q_tm1[a_tm1]: batched, an index is a gather whose
+    # gradient is a scatter; the product is elementwise and fuses. Same value.
+    q_taken = jnp.sum(q_tm1 * jax.nn.one_hot(a_tm1, q_tm1.shape[0], dtype=q_tm1.dtype))
+    return jax.lax.stop_gradient(target_tm1) - q_taken
 
 
 def td_loss(td: jax.Array, kind: str) -> jax.Array:

@@ -1,7 +1,15 @@
 """A stack of L cells, one time step over it, and the recurrent context.
 
-Per-cell parameters are stacked with a leading layer axis ``[L, ...]``,
-padded to the widest cell (see :mod:`lfjax.cells`). Within one time step the
+Parameters come in two layouts, both read by :func:`cells_of`:
+
+- ``stacked``: one dict whose leaves carry a leading layer axis ``[L, ...]``,
+  padded to the widest cell (see :mod:`lfjax.cells`): what a ``jax.vmap`` over
+  the cells needs (``layer_update=vmap``);
+- ``cells``: a tuple of L dicts, each cell at its own shapes: what a cell-by-cell
+  update needs (``layer_update=loop|fused``). It saves the update from slicing
+  the real corner out of the padding and writing it back, and its optimiser
+  state holds no padding (with the input-major ``w_q``, LF's Breakout training
+  went from 1,200 to 1,557 env steps/s, benchmarks/NOTES.md). Within one time step the
 pass is sequential (cell l needs h_t^{l-1}); across time, cell l reads cell
 l+1's activations from t-1 (forward connections). Every input a cell takes
 from another cell, or from the past, goes through ``stop_gradient``: no
@@ -78,18 +86,29 @@ def out_masks(spec: NetSpec) -> np.ndarray:
     return m
 
 
-def init_network(key: jax.Array, spec: NetSpec) -> dict:
-    """Stacked, padded parameters: every leaf has a leading ``[L]`` axis."""
+LAYOUTS = ("stacked", "cells")
+
+
+def init_network(key: jax.Array, spec: NetSpec, layout: str = "stacked") -> dict | tuple[dict, ...]:
+    """The stack's parameters in ``layout`` (the same values in either)."""
     keys = jax.random.split(key, spec.num_cells)
-    cells = [
-        pad_cell(init_cell(keys[l], spec.input_dim(l), w, spec.cell), spec.d_in_max, spec.w_max)
-        for l, w in enumerate(spec.widths)
-    ]
-    return jax.tree.map(lambda *xs: jnp.stack(xs), *cells)
+    cells = tuple(init_cell(keys[l], spec.input_dim(l), w, spec.cell) for l, w in enumerate(spec.widths))
+    if layout == "cells":
+        return cells
+    if layout != "stacked":
+        raise ValueError(f"layout={layout!r}; accepted: {', '.join(LAYOUTS)}")
+    return stack_cells(cells, spec)
 
 
-def cells_of(params: dict, spec: NetSpec) -> list[dict]:
-    """The stacked, padded parameters as L per-cell dicts at their own shapes."""
+def stack_cells(cells, spec: NetSpec) -> dict:
+    """Per-cell dicts at their own shapes -> the stacked, padded layout."""
+    return jax.tree.map(lambda *xs: jnp.stack(xs), *[pad_cell(p, spec.d_in_max, spec.w_max) for p in cells])
+
+
+def cells_of(params, spec: NetSpec) -> list[dict]:
+    """Either layout as L per-cell dicts at their own shapes."""
+    if isinstance(params, tuple | list):
+        return list(params)
     return [
         unpad_cell(jax.tree.map(lambda a, l=l: a[l], params), spec.input_dim(l), w) for l, w in enumerate(spec.widths)
     ]
@@ -118,16 +137,16 @@ def network_step(params: dict, spec: NetSpec, ctx: Context, x: jax.Array) -> Ste
     """One time step through the stack, unbatched.
 
     Args:
-      params: stacked cell parameters ``[L, ...]``.
+      params: the cells' parameters, either layout.
       ctx: ``h [L, W_max]`` activations at t-1.
       x: ``[D]`` flattened observation at t.
     """
     chex.assert_shape(x, (spec.obs_dim,))
     chex.assert_shape(ctx.h, (spec.num_cells, spec.w_max))
-    # Each cell runs at its own widths: the stored parameters are padded to the
-    # widest cell (one array per leaf, leading layer axis), but multiplying the
-    # padding would cost up to (W_max / W_l)^2 for nothing. Padding is inert,
-    # so outputs are the same; they are padded back for the stacked carry.
+    # Each cell runs at its own widths: stacked parameters are padded to the
+    # widest cell, but multiplying the padding would cost up to (W_max / W_l)^2
+    # for nothing. Padding is inert, so outputs are the same; they are padded
+    # back for the stacked carry.
     hs, qs, us = [], [], []
     below = x
     for l, (w, p_l) in enumerate(zip(spec.widths, cells_of(params, spec), strict=True)):

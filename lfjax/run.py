@@ -28,7 +28,8 @@ USAGE = """usage: python -m lfjax.train [key=value ...]
   seed=N   out=DIR   and every field of lfjax.config.Config (see README).
 """
 
-FORMAT_VERSION = 1
+# 2: LF's w_q stored input-major [W_in, A, W_out]; loop/fused keep per-cell parameters.
+FORMAT_VERSION = 2
 
 
 def _atomic_write_bytes(path: Path, data: bytes) -> None:

@@ -25,7 +25,8 @@ def test_throughput_quick(tmp_path):
     assert [r["devices"] for r in data["sweep_devices"]["rows"]] == [1, 4]
     md = (tmp_path / "RESULTS-quick.md").read_text()
     assert md.startswith("# Throughput results")
-    assert "## Targets (issue 4)" in md and "vmapped seeds >= 4x sequential" in md
+    assert "## Targets (issue 15)" in md and "LF training >= 1.0x DQN, cpu preset, breakout" in md
+    assert "Skipped: not run (--quick)" in md
 
 
 def test_targets_are_judged_from_the_figures():
@@ -34,33 +35,63 @@ def test_targets_are_judged_from_the_figures():
     def upd(agent, lu, batch, mfu):
         return dict(agent=agent, context="stored", layer_update=lu, batch=batch, mfu=mfu)
 
+    def train(env, agent, lu, sps, **kw):
+        return dict(env=env, agent=agent, layer_update=lu, env_steps_per_s=sps, **kw)
+
     res = dict(
         update_ratio_lf_over_dqn={
             "stored_vmap_batch32": 0.5,
-            "stored_fused_batch32": 1.25,
+            "stored_fused_batch32": 1.05,
             "burn_in_fused_batch32": 9.0,  # not a stored row: must not count
-            "stored_fused_batch256": 1.1,
+            "stored_fused_batch256": 0.9,
         },
         update=[upd("lf", "fused", 32, 0.9), upd("lf", "vmap", 256, 0.2), upd("lf", "fused", 256, 0.55)],
-        seed_scaling=[dict(seeds=1, speedup=1.0), dict(seeds=16, speedup=3.9)],
+        train=[
+            train("breakout", "lf", "fused", 2100.0),
+            train("breakout", "lf", "loop", 1900.0),
+            train("breakout", "lf", "fused @ abc1234 (baseline)", 1000.0, baseline="abc1234"),
+            train("breakout", "dqn", "-", 2000.0),
+            train("seaquest", "lf", "fused", 900.0),
+            train("seaquest", "dqn", "-", 1000.0),
+        ],
         anchors=[
             dict(
                 label="ad reference settings at batch 32",
+                anchor="ad",
                 env_steps_per_s=220.0,
                 anchor_env_steps_per_s=54.0,
                 ratio=220 / 54,
             ),
             dict(
-                label="dqn_minatar paper settings", env_steps_per_s=600.0, anchor_env_steps_per_s=316.0, ratio=600 / 316
+                label="dqn_minatar paper settings, torch 2 threads",
+                anchor="dqn",
+                env_steps_per_s=600.0,
+                anchor_env_steps_per_s=316.0,
+                ratio=600 / 316,
             ),
         ],
     )
     got = {t["target"]: (t["measured"], t["met"]) for t in targets(res)}
-    assert got["LF update >= 1.2x matched DQN, stored, batch 32"] == ("1.25x (fused)", True)
-    assert got["LF update >= 1.2x matched DQN, stored, batch 256"] == ("1.10x (fused)", False)
-    assert got["LF update MFU >= 50% at batch 256"] == ("55% (fused)", True)
-    assert got["16 vmapped seeds >= 4x sequential"][1] is False
-    assert got["ad reference settings at batch 32 >= 4x 54.0"][1] is True
-    assert got["dqn_minatar paper settings >= 2x 316.0"][1] is False
+    assert got["LF update >= 1.0x matched DQN, stored, batch 32"] == ("1.05x (fused)", True)
+    assert got["LF update >= 1.0x matched DQN, stored, batch 256"] == ("0.90x (fused)", False)
+    assert got["LF training >= 1.0x DQN, cpu preset, breakout"] == ("1.05x (fused)", True)
+    assert got["LF training >= 1.0x DQN, cpu preset, seaquest"] == ("0.90x (fused)", False)
+    assert got["LF training >= 2x commit abc1234, cpu preset, breakout"] == ("2.10x (2100 against 1000)", True)
+    assert got["ad reference settings at batch 32 >= 4x the anchor"][1] is True
+    assert got["dqn_minatar paper settings, torch 2 threads >= 4x the anchor"][1] is False
     md = "\n".join(render_targets(res))
-    assert "What limits the missed ones" in md and "input gradient through W_q" in md
+    assert "What limits the missed ones" in md and "in a chain" in md
+
+
+def test_anchors_are_found_or_skipped_with_a_reason(tmp_path):
+    from benchmarks import anchors
+
+    found, why = anchors.find({})
+    assert found is None and "LFJAX_ANCHORS is not set" in why
+    found, why = anchors.find({"LFJAX_ANCHORS": str(tmp_path), "LFJAX_ANCHOR_TIMERS": str(tmp_path)})
+    assert found is None and "missing venv python" in why and "AD timer" in why
+    for f in ("venv/bin/python", "ad-paper/src/x", "run_ad_reference.py", "run_minatar_dqn.py"):
+        (tmp_path / f).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / f).write_text("")
+    found, why = anchors.find({"LFJAX_ANCHORS": str(tmp_path), "LFJAX_ANCHOR_TIMERS": str(tmp_path)})
+    assert found is not None and why == "" and found.ad_src == tmp_path / "ad-paper"

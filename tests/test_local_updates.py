@@ -8,7 +8,7 @@ import pytest
 
 from lfjax.agents import lf
 from lfjax.config import make_config
-from lfjax.network import init_network, out_masks
+from lfjax.network import init_network, out_masks, stack_cells
 from tests.helpers import random_batch, tiny_cfg
 
 CASES = [
@@ -79,8 +79,10 @@ def test_vmapped_equals_looped(layers, jit):
 def test_update_changes_only_real_weights():
     cfg, spec, params, target, batch = setup(dict(agent="lf"))
     agent = lf.make_lf_agent(cfg, 5, 3)
+    params, target = (init_network(jax.random.key(k), spec, "cells") for k in (0, 1))
     opt_state = agent.init_opt(params)
     new, _, m = agent.update(params, target, opt_state, batch)
+    new, params = stack_cells(new, spec), stack_cells(params, spec)
     assert m.loss.shape == (3,) and np.all(np.isfinite(m.loss))
     # every cell moved; padding (cell 2 has 3 of 6 units) stayed exactly zero
     for l in range(3):
@@ -102,6 +104,7 @@ def test_unpadded_loop_equals_vmapped_update(attention):
     u, a, y = lf.prepare(params, params, spec, batch, 0.99, False, "stored")
     g_v, l_v, q_v = jax.jit(lambda p: local_grads(p, spec, u, a, y, "mse"))(params)
     g_l, l_l, q_l = jax.jit(lambda p: local_grads_unpadded(p, spec, u, a, y, "mse"))(params)
+    g_l = stack_cells(g_l, spec)
     np.testing.assert_allclose(l_l, l_v, rtol=1e-5)
     np.testing.assert_allclose(q_l, q_v, rtol=1e-5, atol=1e-7)
     for k in g_v:
@@ -119,11 +122,13 @@ def test_fused_update_equals_vmapped_update(case):
     agents = {k: lf.make_lf_agent(dataclasses.replace(cfg, layer_update=k), 5, 3) for k in ("vmap", "fused")}
     out = {}
     for k, agent in agents.items():
-        p, s = params, agent.init_opt(params)
-        step = jax.jit(lambda p, s, agent=agent: agent.update(p, target, s, batch))
+        layout = "stacked" if k == "vmap" else "cells"  # the layout each update keeps
+        p0, t0 = (init_network(jax.random.key(i), spec, layout) for i in (0, 1))
+        p, s = p0, agent.init_opt(p0)
+        step = jax.jit(lambda p, s, agent=agent, t0=t0: agent.update(p, t0, s, batch))
         for _ in range(3):
             p, s, m = step(p, s)
-        out[k] = (p, m)
+        out[k] = (p if layout == "stacked" else stack_cells(p, spec), m)
     (p_v, m_v), (p_f, m_f) = out["vmap"], out["fused"]
     np.testing.assert_allclose(m_f.loss, m_v.loss, rtol=1e-5)
     np.testing.assert_allclose(m_f.q_mean, m_v.q_mean, rtol=1e-5, atol=1e-7)

@@ -54,8 +54,13 @@ def test_bad_sweeps_are_one_line_errors(arg, msg):
 # ---------------------------------------------------------------------------
 
 
-def test_traced_grid_equals_separate_static_runs_and_compiles_once():
-    cfg = tiny_cfg(total_steps=1600, sweep=(("lr", (1e-3, 3e-3)), ("gamma", (0.9, 0.99))))
+@pytest.mark.parametrize("layer_update", ["vmap", "fused"])
+def test_traced_grid_equals_separate_static_runs_and_compiles_once(layer_update):
+    """Exactly with the stacked parameter layout (vmap); with the per-cell one
+    (loop, fused) to float32 rounding: XLA compiles the run-batched per-cell
+    products with another summation order, which parts the losses after ~25 log
+    intervals here, while every return stays equal."""
+    cfg = tiny_cfg(layer_update=layer_update, total_steps=1600, sweep=(("lr", (1e-3, 3e-3)), ("gamma", (0.9, 0.99))))
     g = run_grid(cfg)
     train = jax.jit(jax.vmap(make_train(cfg)))
     keys = seed_keys(cfg.seed, cfg.num_seeds)[g.seed]
@@ -70,8 +75,11 @@ def test_traced_grid_equals_separate_static_runs_and_compiles_once():
     for r, point in enumerate(g.points):
         single = make_config(dict(cfg.to_dict(), sweep=(), **point))
         ref = jax.jit(make_train(single))(seed_keys(cfg.seed, 1)[0])
-        np.testing.assert_allclose(out.metrics.loss[r], ref.metrics.loss, rtol=2e-5, equal_nan=True)
-        np.testing.assert_allclose(out.eval.returns[r], ref.eval.returns)
+        if layer_update == "vmap":
+            np.testing.assert_array_equal(out.metrics.loss[r], ref.metrics.loss)
+        else:  # training starts at interval 13: the first ~30 updates
+            np.testing.assert_allclose(out.metrics.loss[r, :20], ref.metrics.loss[:20], rtol=2e-5, equal_nan=True)
+        np.testing.assert_array_equal(out.eval.returns[r], ref.eval.returns)
     # the values matter: gamma 0.9 and 0.99 (same lr) train differently
     assert not np.allclose(out.metrics.q_mean[0], out.metrics.q_mean[1], equal_nan=True)
 

@@ -16,9 +16,11 @@ The update (DESIGN 1.3, 1.4):
    nothing (not even global-norm clipping) couples the cells.
 
 ``layer_update`` picks how step 3 runs (same numbers, tested): ``vmap`` as
-above; ``loop``, cell by cell at each cell's own widths; ``fused``, cell by
-cell with each gradient taken from the vjp of step 1's forward (see
-:func:`fused_grads`), the optimiser state per cell.
+above, on the stacked parameter layout; ``loop``, cell by cell at each cell's
+own widths; ``fused``, cell by cell with each gradient taken from the vjp of
+step 1's forward (see :func:`fused_grads`). ``loop`` and ``fused`` keep the
+parameters and the optimiser state per cell (the ``cells`` layout of
+:mod:`lfjax.network`).
 """
 
 from __future__ import annotations
@@ -30,7 +32,7 @@ import jax.numpy as jnp
 
 from lfjax import losses
 from lfjax.agents.base import Agent, UpdateMetrics, apply_updates, make_optimizer
-from lfjax.cells import CellSpec, cell_apply, init_cell, pad_cell
+from lfjax.cells import CellSpec, cell_apply, init_cell
 from lfjax.network import (
     Context,
     NetSpec,
@@ -139,23 +141,18 @@ def local_grads_looped(params, spec: NetSpec, u, a_tm1, y, loss_kind: str):
 
 def local_grads_unpadded(params, spec: NetSpec, u, a_tm1, y, loss_kind: str):
     """The same as :func:`local_grads`, one cell at a time at the cell's own
-    widths (no padded rows or columns in the matmuls); gradients padded back.
+    widths (no padded rows or columns in the matmuls).
 
     Padding is inert (zero inputs, masked outputs, zero gradients), so this
     gives the same numbers; on a CPU, where a batched matmul over the layer
     axis is no faster than the same matmuls one after another, skipping the
     padding is the cheaper way (``layer_update=loop``; benchmarks).
+
+    Returns per-cell *unpadded* gradients (a list of L dicts), loss [L], q_mean [L].
     """
     fn = jax.value_and_grad(partial(cell_loss, cell=spec.cell, loss_kind=loss_kind, mask_l=None), has_aux=True)
-    outs = []
-    for l, p_l in enumerate(cells_of(params, spec)):
-        (loss, q), g = fn(p_l, u[:, l, : spec.input_dim(l)], a_tm1, y[:, l])
-        outs.append((loss, q, pad_cell(g, spec.d_in_max, spec.w_max)))
-    grads = jax.tree.map(lambda *g: jnp.stack(g), *[g for _, _, g in outs])
-    return grads, jnp.stack([o[0] for o in outs]), jnp.stack([o[1] for o in outs])
-
-
-LAYER_UPDATES = {"vmap": local_grads, "loop": local_grads_unpadded}
+    outs = [fn(p_l, u[:, l, : spec.input_dim(l)], a_tm1, y[:, l]) for l, p_l in enumerate(cells_of(params, spec))]
+    return [g for _, g in outs], jnp.stack([lq[0] for lq, _ in outs]), jnp.stack([lq[1] for lq, _ in outs])
 
 
 def fused_grads(
@@ -204,14 +201,6 @@ def fused_grads(
     return grads, jnp.stack(loss), jnp.stack(q_mean)
 
 
-def add_to_cell(params, l: int, delta: dict):
-    """``params`` with cell ``l``'s real corner (the shape of ``delta``'s leaves) moved by ``delta``."""
-    return {
-        k: (x.at[(l, *(slice(0, n) for n in delta[k].shape))].add(delta[k]) if k in delta else x)
-        for k, x in params.items()
-    }
-
-
 def prepare(params, target_params, spec: NetSpec, batch: Transition, gamma: float, double_q: bool, mode: str):
     """Inputs and targets of every cell for a sampled batch: ``u [B,L,D_in]``, ``a [B]``, ``y [B,L]``."""
     ctx = sampled_context(params, spec, batch, mode)
@@ -249,50 +238,57 @@ def network_losses(
 # ---------------------------------------------------------------------------
 
 
+def layout_of(cfg) -> str:
+    """The parameter layout an update needs (:mod:`lfjax.network`)."""
+    return "stacked" if cfg.layer_update == "vmap" else "cells"
+
+
 def make_lf_agent(cfg, obs_dim: int, num_actions: int) -> Agent:
     spec = net_spec(cfg, obs_dim, num_actions)
     opt = make_optimizer(cfg)
     mode = cfg.context
+    layout = layout_of(cfg)
 
     def act(params, ctx: Context, obs):
         out = network_step(params, spec, ctx, obs)
         return out.q, Context(h=out.h)
 
-    def update_stacked(params, target_params, opt_state, batch: Transition, hyper=None):
+    def update_vmap(params, target_params, opt_state, batch: Transition, hyper=None):
         lr, gamma = (cfg.lr, cfg.gamma) if hyper is None else (hyper.lr, hyper.gamma)
         u, a, y = prepare(params, target_params, spec, batch, gamma, cfg.double_q, mode)
-        grads, loss, q_mean = LAYER_UPDATES[cfg.layer_update](params, spec, u, a, y, cfg.loss)
+        grads, loss, q_mean = local_grads(params, spec, u, a, y, cfg.loss)
         direction, opt_state = jax.vmap(opt.update)(grads, opt_state, params)
         params = apply_updates(params, direction, lr)
         return params, opt_state, UpdateMetrics(loss=loss, q_mean=q_mean)
 
-    # fused: the optimiser's state is kept per cell at the cell's own shapes, so
-    # Adam reads and writes only real parameters (the padded stack holds about
-    # twice as many), and the stacked parameters change only in their real corner.
-    def init_opt_cells(params):
-        return tuple(opt.init(p_l) for p_l in cells_of(params, spec))
+    def cell_grads(params, target_params, batch, gamma):
+        if cfg.layer_update == "fused":
+            return fused_grads(params, target_params, spec, batch, gamma, cfg.double_q, mode, cfg.loss)
+        u, a, y = prepare(params, target_params, spec, batch, gamma, cfg.double_q, mode)
+        return local_grads_unpadded(params, spec, u, a, y, cfg.loss)
 
-    def update_fused(params, target_params, opt_state, batch: Transition, hyper=None):
+    # loop and fused: the parameters and the optimiser's state are per cell at
+    # the cell's own shapes, so Adam reads and writes only real parameters, in place.
+    def update_cells(params, target_params, opt_state, batch: Transition, hyper=None):
         lr, gamma = (cfg.lr, cfg.gamma) if hyper is None else (hyper.lr, hyper.gamma)
-        grads, loss, q_mean = fused_grads(params, target_params, spec, batch, gamma, cfg.double_q, mode, cfg.loss)
-        new_state = []
-        for l, (g_l, s_l, p_l) in enumerate(zip(grads, opt_state, cells_of(params, spec), strict=True)):
+        grads, loss, q_mean = cell_grads(params, target_params, batch, gamma)
+        new_params, new_state = [], []
+        for g_l, s_l, p_l in zip(grads, opt_state, params, strict=True):
             d_l, s_l = opt.update(g_l, s_l, p_l)
-            params = add_to_cell(params, l, jax.tree.map(lambda d: (-lr) * d, d_l))
+            new_params.append(apply_updates(p_l, d_l, lr))
             new_state.append(s_l)
-        return params, tuple(new_state), UpdateMetrics(loss=loss, q_mean=q_mean)
+        return tuple(new_params), tuple(new_state), UpdateMetrics(loss=loss, q_mean=q_mean)
 
-    fused = cfg.layer_update == "fused"
-
+    stacked = layout == "stacked"
     return Agent(
         name=cfg.agent,
         num_cells=spec.num_cells,
         num_actions=num_actions,
-        init=lambda key: init_network(key, spec),
+        init=lambda key: init_network(key, spec, layout),
         init_context=lambda: zero_context(spec),
         act=act,
-        init_opt=init_opt_cells if fused else jax.vmap(opt.init),
-        update=update_fused if fused else update_stacked,
+        init_opt=jax.vmap(opt.init) if stacked else (lambda params: tuple(opt.init(p_l) for p_l in params)),
+        update=update_vmap if stacked else update_cells,
         context_shape=(spec.num_cells, spec.w_max) if mode == "stored" else None,
         seq_len=1 if mode == "stored" else cfg.context_len + 1,
         num_params=num_params(spec),
