@@ -60,7 +60,7 @@ def run_status(out: Path) -> str:
 
 def _record_sitting(out: Path, started: float, from_step: int | None, finished: bool) -> None:
     """``from_step``: where the sitting resumed (lfjax.run's summary); None if it did not finish."""
-    from lfjax.run import atomic_write_text
+    from lfjax.store import atomic_write_text
 
     path = out / "sittings.json"
     sittings = json.loads(path.read_text()) if path.is_file() else []
@@ -72,6 +72,7 @@ def run_one(spec: RunSpec, root: Path, progress: bool = True) -> dict:
     """Train one (game, variant) unless already done; resume if interrupted before."""
     from lfjax import run as lfrun
     from lfjax.config import make_config
+    from lfjax.store import atomic_write_text
 
     out = run_dir(root, spec)
     cfg = make_config(run_overrides(spec), out=str(out), overwrite=True, progress=progress)
@@ -106,7 +107,7 @@ def run_one(spec: RunSpec, root: Path, progress: bool = True) -> dict:
         summary = lfrun.run(cfg, out, resume=resume)
     except lfrun.Diverged as e:
         _record_sitting(out, started, None, finished=False)
-        lfrun.atomic_write_text(out / "diverged.json", json.dumps(dict(message=str(e)), indent=2))
+        atomic_write_text(out / "diverged.json", json.dumps(dict(message=str(e)), indent=2))
         # metrics.csv shows how it went; the replay-holding state has no further use
         (out / "checkpoint" / "state.msgpack").unlink(missing_ok=True)
         raise

@@ -181,6 +181,7 @@ def run_one(sweep: Sweep, run: str) -> str:
     """Train one run unless it is done or diverged; returns its status afterwards."""
     from lfjax import run as lfrun
     from lfjax.config import make_config
+    from lfjax.store import atomic_write_text
 
     out = run_dir(sweep.name, run)
     if (out / "summary.json").is_file():
@@ -196,7 +197,7 @@ def run_one(sweep: Sweep, run: str) -> str:
     try:
         lfrun.run(cfg, out, resume=resume)
     except lfrun.Diverged as e:
-        lfrun.atomic_write_text(out / "diverged.json", json.dumps(dict(message=str(e)), indent=2))
+        atomic_write_text(out / "diverged.json", json.dumps(dict(message=str(e)), indent=2))
         (out / "checkpoint" / "state.msgpack").unlink(missing_ok=True)
         return "diverged"
     (out / "checkpoint" / "state.msgpack").unlink(missing_ok=True)  # the replay is only for resuming
@@ -211,7 +212,7 @@ def run_one(sweep: Sweep, run: str) -> str:
 def _curve(out: Path, num_seeds: int, points: tuple[int, ...]) -> list[str]:
     """Training return at each of ``points`` (env steps): the mean over seeds of the episodes
     that ended in the 5% of the run's steps before it."""
-    from lfjax.run import read_metrics
+    from lfjax.store import read_metrics
     from lfjax.train import tail_return
 
     if not (out / "metrics.csv").is_file():
@@ -255,7 +256,7 @@ def sweep_section(sweep: Sweep) -> list[str]:
         if (out / "summary.json").is_file():
             s = json.loads((out / "summary.json").read_text())
             status = "done"
-            from lfjax.run import train_returns
+            from lfjax.store import train_returns
 
             # runs started before summary.json had it: the same numbers from metrics.csv
             per_seed = s.get("train_return") or train_returns(out / "metrics.csv", n)

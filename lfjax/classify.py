@@ -515,7 +515,7 @@ def run(cfg: ClassifyConfig, out: Path, data: Dataset | None = None) -> dict:
     from flax import serialization
     from tqdm import tqdm
 
-    from lfjax.run import atomic_write_text
+    from lfjax.store import atomic_write_text
 
     t_start = time.time()
     data = load_dataset(cfg.data, cfg.data_dir) if data is None else data

@@ -326,10 +326,7 @@ def _parse_int_tuple(key: str, raw: str) -> tuple[int, ...]:
     return tuple(_parse_int(key, part) for part in text.split(","))
 
 
-def _parse_value(key: str, raw):
-    if not isinstance(raw, str) or key == "sweep":  # sweep: see _normalise_sweep
-        return raw
-    typ = _TYPES[key]
+def _parse_typed(key: str, raw: str, typ):
     if typ is bool:
         return _parse_bool(key, raw)
     if typ is int:
@@ -343,12 +340,25 @@ def _parse_value(key: str, raw):
     raise AssertionError(f"no parser for {key}: {typ}")  # a bug, not user input
 
 
-def _unknown_key(key: str) -> ConfigError:
+def _parse_value(key: str, raw):
+    if not isinstance(raw, str) or key == "sweep":  # sweep: see _normalise_sweep
+        return raw
+    return _parse_typed(key, raw, _TYPES[key])
+
+
+def _unknown_key(key: str, accepted=_FIELDS) -> ConfigError:
     import difflib
 
-    close = difflib.get_close_matches(key, _FIELDS, n=1)
+    close = difflib.get_close_matches(key, accepted, n=1)
     hint = f" (did you mean {close[0]}?)" if close else ""
-    return ConfigError(f"unknown key {key!r}{hint}; accepted keys: {', '.join(sorted(_FIELDS))}")
+    return ConfigError(f"unknown key {key!r}{hint}; accepted keys: {', '.join(sorted(accepted))}")
+
+
+def _split_arg(arg: str, example: str) -> tuple[str, str]:
+    if "=" not in arg:
+        raise ConfigError(f"argument {arg!r} is not key=value (e.g. {example})")
+    key, raw = arg.split("=", 1)
+    return key.strip(), raw
 
 
 def parse_overrides(args: list[str]) -> dict:
@@ -356,10 +366,7 @@ def parse_overrides(args: list[str]) -> dict:
     out: dict = {}
     sweep: list = []
     for arg in args:
-        if "=" not in arg:
-            raise ConfigError(f"argument {arg!r} is not key=value (e.g. env=breakout total_steps=20000)")
-        key, raw = arg.split("=", 1)
-        key = key.strip()
+        key, raw = _split_arg(arg, "env=breakout total_steps=20000")
         if key.startswith("sweep."):
             sweep.append(_parse_sweep_axis(key[len("sweep.") :], raw))
             continue
@@ -368,6 +375,21 @@ def parse_overrides(args: list[str]) -> dict:
         out[key] = _parse_value(key, raw)
     if sweep:
         out["sweep"] = tuple(sweep)
+    return out
+
+
+def parse_args(args: list[str], fields: dict[str, type], example: str) -> dict:
+    """Another command's ``key=value`` arguments, parsed and reported as :func:`parse_overrides` does.
+
+    ``fields``: the accepted keys and their types (bool, int, float, str,
+    tuple[int, ...]); ``example``: shown when an argument is not key=value.
+    """
+    out: dict = {}
+    for arg in args:
+        key, raw = _split_arg(arg, example)
+        if key not in fields:
+            raise _unknown_key(key, fields)
+        out[key] = _parse_typed(key, raw, fields[key])
     return out
 
 

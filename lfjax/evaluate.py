@@ -11,37 +11,37 @@ from __future__ import annotations
 import json
 import sys
 
-from lfjax.config import ConfigError
+from lfjax.config import ConfigError, parse_args
+
+USAGE = "usage: python -m lfjax.evaluate out=DIR [episodes=N] [epsilon=X] [seed=K] [video=true]"
+ARGS = {"out": str, "episodes": int, "epsilon": float, "seed": int, "video": bool}
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
+    if any(a in ("-h", "--help", "help") for a in argv):
+        print(USAGE)
+        return 0
     try:
-        kv = dict(a.split("=", 1) for a in argv if "=" in a)
-        bad = [a for a in argv if "=" not in a] + [
-            k for k in kv if k not in ("out", "episodes", "epsilon", "seed", "video")
-        ]
-        if bad:
-            raise ConfigError(f"unknown argument {bad[0]!r}; accepted: out=DIR episodes=N epsilon=X seed=K video=true")
-        if "out" not in kv:
+        args = parse_args(argv, ARGS, "out=runs/breakout-lf-... episodes=10")
+        if "out" not in args:
             raise ConfigError("out=DIR is required (a run directory written by python -m lfjax.train)")
+        if args.get("episodes", 1) < 1:
+            raise ConfigError(f"episodes={args['episodes']}: must be >= 1")
+        if not 0.0 <= args.get("epsilon", 0.0) <= 1.0:
+            raise ConfigError(f"epsilon={args['epsilon']}: must be in [0, 1]")
         import dataclasses
 
         import jax
         import numpy as np
 
         from lfjax.policy import load_params
-        from lfjax.train import make_trainer
+        from lfjax.trainer import make_trainer
 
-        cfg, _, params = load_params(kv["out"])
-        try:
-            episodes = int(kv.get("episodes", cfg.eval_episodes))
-            epsilon = float(kv.get("epsilon", cfg.eval_epsilon))
-            seed = int(kv.get("seed", 12345))
-        except ValueError as e:
-            raise ConfigError(f"bad value: {e}") from None
-        if episodes < 1 or not 0 <= epsilon <= 1:
-            raise ConfigError("episodes must be >= 1 and epsilon in [0, 1]")
+        cfg, _, params = load_params(args["out"])
+        episodes = args.get("episodes", cfg.eval_episodes)
+        epsilon = args.get("epsilon", cfg.eval_epsilon)
+        seed = args.get("seed", 12345)
         cfg = dataclasses.replace(cfg, eval_episodes=episodes, eval_epsilon=epsilon)
         trainer = make_trainer(cfg)
     except ConfigError as e:
@@ -54,8 +54,8 @@ def main(argv: list[str] | None = None) -> int:
     for name, vals in result.items():
         print(f"{name:>10}: " + " ".join(f"{v:8.2f}" for v in vals) + f"   mean {np.mean(vals):.2f}")
     print(json.dumps({"episodes": episodes, "epsilon": epsilon, "return_per_head": result}))
-    if kv.get("video", "false").lower() in ("1", "true", "yes"):
-        path = write_gif(kv["out"], trainer, jax.tree.map(lambda x: x[0], params), epsilon, seed)
+    if args.get("video", False):
+        path = write_gif(args["out"], trainer, jax.tree.map(lambda x: x[0], params), epsilon, seed)
         print(f"wrote {path}")
     return 0
 

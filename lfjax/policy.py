@@ -16,25 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from lfjax.config import ConfigError, make_config
-
-
-class CheckpointError(ConfigError):
-    """A checkpoint that is missing, truncated or does not fit the run's config."""
-
-
-def restore_msgpack(path: Path, target):
-    """``target``-shaped pytree from a flax-msgpack file; :class:`CheckpointError`
-    if the file is unreadable (truncated, foreign) or its arrays do not fit."""
-    from flax import serialization
-
-    try:
-        got = serialization.from_bytes(target, path.read_bytes())
-    except Exception as e:  # msgpack raises several types on truncated data
-        raise CheckpointError(f"checkpoint {path} is unreadable ({type(e).__name__}); it may be truncated") from None
-    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(target), strict=True):
-        if np.shape(a) != np.shape(b):
-            raise CheckpointError(f"checkpoint {path} does not fit this config (array {np.shape(a)} vs {np.shape(b)})")
-    return got
+from lfjax.store import FORMAT_VERSION, CheckpointError, restore_msgpack
 
 
 def _read_run(out_dir: str | Path):
@@ -58,8 +40,7 @@ def load_params(out_dir: str | Path):
     """(config, trainer, params with runs on the leading axis) of a finished run.
 
     A run is a seed; with a sweep, run ``point * num_seeds + seed``."""
-    from lfjax.run import FORMAT_VERSION
-    from lfjax.train import make_trainer
+    from lfjax.trainer import make_trainer
 
     out, cfg, meta = _read_run(out_dir)
     if meta.get("format_version") != FORMAT_VERSION:

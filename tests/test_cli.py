@@ -173,3 +173,48 @@ def test_evaluate_cli(smoke_run):
     assert gif.n_frames >= 2 and gif.size == (160, 160)  # 10x10 MinAtar grid, 16 px a cell
     res = subprocess.run([sys.executable, "-m", "lfjax.evaluate", "out=/nonexistent"], capture_output=True, text=True)
     assert res.returncode == 2 and res.stderr.startswith("error: ") and "Traceback" not in res.stderr
+
+
+EVAL_BAD = [
+    (["episodes=lots"], "episodes='lots': expected an integer"),
+    (["episode=3"], "unknown key 'episode' (did you mean episodes?); accepted keys: episodes, epsilon, out, seed"),
+    (["video=maybe"], "video='maybe': expected a boolean"),
+    (["epsilon=2"], "epsilon=2.0: must be in [0, 1]"),
+    (["episodes=0"], "episodes=0: must be >= 1"),
+    (["runs/x"], "argument 'runs/x' is not key=value"),
+]
+
+
+@pytest.mark.parametrize("args,msg", EVAL_BAD, ids=[" ".join(a) for a, _ in EVAL_BAD])
+def test_evaluate_bad_input_exits_2_with_one_line(args, msg, tmp_path, capsys):
+    from lfjax import evaluate
+
+    assert evaluate.main([f"out={tmp_path}", *args]) == 2
+    lines = [ln for ln in capsys.readouterr().err.strip().splitlines() if ln]
+    assert len(lines) == 1 and lines[0].startswith("error: "), lines
+    assert msg in lines[0], lines[0]
+    assert evaluate.main(["episodes=2"]) == 2
+    assert "out=DIR is required" in capsys.readouterr().err
+
+
+def test_evaluate_errors_read_like_train(tmp_path):
+    """The same mistake gets the same one-line message from both commands (config's parser)."""
+
+    def err(module, *args):
+        res = subprocess.run([sys.executable, "-m", module, *args], capture_output=True, text=True, timeout=600)
+        assert res.returncode == 2 and "Traceback" not in res.stderr, res.stderr
+        return res.stderr.strip()
+
+    out = f"out={tmp_path / 'o'}"
+    assert (
+        err("lfjax.evaluate", out, "seed=x")
+        == err("lfjax.train", out, "seed=x")
+        == ("error: seed='x': expected an integer")
+    )
+    ev, tr = err("lfjax.evaluate", out, "sed=1"), err("lfjax.train", out, "sed=1")
+    assert (
+        ev.split("; accepted keys: ")[0]
+        == tr.split("; accepted keys: ")[0]
+        == ("error: unknown key 'sed' (did you mean seed?)")
+    )
+    assert ev.endswith("; accepted keys: episodes, epsilon, out, seed, video")

@@ -1,0 +1,221 @@
+"""The files of a run, in their formats: written atomically, read back checked.
+
+- ``checkpoint/params.msgpack`` + ``meta.json``: the parameters of every run
+  (runs on the leading axis), what :mod:`lfjax.policy` loads;
+- ``checkpoint/state.msgpack``: the whole training state, what resume reads;
+- ``metrics.csv``: one row per (run, chunk);
+- the per-grid-point summary of a sweep.
+
+The CLI (:mod:`lfjax.run`), policy loading (:mod:`lfjax.policy`) and
+:mod:`lfjax.merge` all read and write through here; it imports none of them.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+from lfjax.config import Config, ConfigError
+
+# 2: LF's w_q stored input-major [W_in, A, W_out]; loop/fused keep per-cell parameters.
+FORMAT_VERSION = 2
+
+
+def _atomic_write_bytes(path: Path, data: bytes) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    _atomic_write_bytes(path, text.encode())
+
+
+# ---------------------------------------------------------------------------
+# Checkpoints
+# ---------------------------------------------------------------------------
+
+
+class CheckpointError(ConfigError):
+    """A checkpoint that is missing, truncated or does not fit the run's config."""
+
+
+def restore_msgpack(path: Path, target):
+    """``target``-shaped pytree from a flax-msgpack file; :class:`CheckpointError`
+    if the file is unreadable (truncated, foreign) or its arrays do not fit."""
+    import jax
+    from flax import serialization
+
+    try:
+        got = serialization.from_bytes(target, path.read_bytes())
+    except Exception as e:  # msgpack raises several types on truncated data
+        raise CheckpointError(f"checkpoint {path} is unreadable ({type(e).__name__}); it may be truncated") from None
+    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(target), strict=True):
+        if np.shape(a) != np.shape(b):
+            raise CheckpointError(f"checkpoint {path} does not fit this config (array {np.shape(a)} vs {np.shape(b)})")
+    return got
+
+
+def save_params(out: Path, params, cfg: Config, trainer, labels: list[dict]) -> None:
+    """``checkpoint/params.msgpack`` (runs on the leading axis) + ``meta.json``."""
+    from flax import serialization
+
+    ck = out / "checkpoint"
+    ck.mkdir(exist_ok=True)
+    _atomic_write_bytes(ck / "params.msgpack", serialization.to_bytes(params))
+    meta = dict(
+        format_version=FORMAT_VERSION,
+        env=cfg.env,
+        agent=cfg.agent,
+        num_seeds=cfg.num_seeds,
+        runs=labels,
+        num_cells=trainer.agent.num_cells,
+        head_names=list(trainer.head_names),
+        num_params=trainer.agent.num_params,
+    )
+    atomic_write_text(ck / "meta.json", json.dumps(meta, indent=2))
+
+
+def save_state(out: Path, host, chunk: int) -> None:
+    """The whole training state after ``chunk`` chunks, in one atomic file.
+
+    ``host``: this process's rows as numpy, key as key data (:func:`lfjax.run.to_host`).
+    The chunk count is inside the payload, so a crash between two writes can
+    never pair a state with the wrong position.
+    """
+    from flax import serialization
+
+    payload = {"format_version": FORMAT_VERSION, "chunk": chunk, "state": host}
+    (out / "checkpoint").mkdir(exist_ok=True)
+    _atomic_write_bytes(out / "checkpoint" / "state.msgpack", serialization.to_bytes(payload))
+
+
+def load_state(out: Path, host_template):
+    """(host state, chunks done) from ``out/checkpoint/state.msgpack``; the template is a fresh host state."""
+    path = out / "checkpoint" / "state.msgpack"
+    if not path.is_file():
+        raise CheckpointError(f"resume={str(out)!r}: no checkpoint/state.msgpack (run with checkpoint_every=N)")
+    target = {"format_version": FORMAT_VERSION, "chunk": 0, "state": host_template}
+    _upgrade_checkpoint(path, host_template)
+    payload = restore_msgpack(path, target)
+    if int(payload["format_version"]) != FORMAT_VERSION:
+        raise CheckpointError(
+            f"checkpoint format_version={payload['format_version']}; this lfjax reads {FORMAT_VERSION}"
+        )
+    return payload["state"], int(payload["chunk"])
+
+
+def _upgrade_checkpoint(path: Path, host_template) -> None:
+    """Checkpoints written before sweeps existed have no ``hyper`` in the state:
+    add the config's values (what those runs used), in place, atomically."""
+    from flax import serialization
+
+    try:
+        raw = serialization.msgpack_restore(path.read_bytes())
+    except Exception:
+        return  # restore_msgpack reports unreadable files
+    state = raw.get("state") if isinstance(raw, dict) else None
+    if isinstance(state, dict) and "hyper" not in state:
+        state["hyper"] = serialization.to_state_dict(host_template.hyper)
+        _atomic_write_bytes(path, serialization.msgpack_serialize(raw))
+
+
+# ---------------------------------------------------------------------------
+# Metrics and summaries
+# ---------------------------------------------------------------------------
+
+
+class MetricsWriter:
+    """``metrics.csv``: one row per (run, chunk), appended as chunks finish.
+
+    A run is a seed, or with a sweep a (grid point, seed): the leading columns
+    are the run's label (``seed``; or ``point``, the swept values, ``seed``).
+    """
+
+    def __init__(self, path: Path, num_cells: int, label_cols: list[str], keep_rows: int | None = None):
+        """``keep_rows``: resume, keeping that many data rows (those of the checkpoint)."""
+        self.label_cols = label_cols
+        self.cols = label_cols + ["env_steps", "episodes", "return_mean", "length_mean", "epsilon"]
+        self.cols += [f"loss_cell{i}" for i in range(num_cells)]
+        self.cols += [f"q_mean_cell{i}" for i in range(num_cells)]
+        self.cols += [f"h_norm_cell{i}" for i in range(num_cells)]
+        if keep_rows is None:
+            self.f = open(path, "w", newline="")
+            self.w = csv.writer(self.f)
+            self.w.writerow(self.cols)
+        else:
+            lines = path.read_text().splitlines(keepends=True) if path.exists() else []
+            kept = lines[: 1 + keep_rows] if lines else [",".join(self.cols) + "\n"]
+            atomic_write_text(path, "".join(kept))
+            self.f = open(path, "a", newline="")
+            self.w = csv.writer(self.f)
+
+    def write(self, m, labels: list[dict]) -> None:
+        """``m``: ChunkMetrics of this process's runs (numpy rows); ``labels``: one per row written."""
+        m = {k: np.asarray(v) for k, v in m._asdict().items()}
+        for i, label in enumerate(labels):
+            row = [label[c] for c in self.label_cols] + [int(m["env_steps"][i]), int(m["episodes"][i])]
+            row += [float(m[k][i]) for k in ("return_mean", "length_mean", "epsilon")]
+            row += [float(x) for x in m["loss"][i]] + [float(x) for x in m["q_mean"][i]]
+            row += [float(x) for x in m["h_norm"][i]]
+            self.w.writerow(row)
+        self.f.flush()
+
+    def close(self) -> None:
+        self.f.close()
+
+
+def read_metrics(path: Path, num_runs: int) -> dict[str, np.ndarray]:
+    """``metrics.csv`` back as ``{column: [runs, chunks]}`` (rows are chunk-major, runs in order)."""
+    with open(path, newline="") as f:
+        rows = list(csv.reader(f))
+    header, body = rows[0], rows[1:]
+    if num_runs < 1 or len(body) % num_runs:
+        raise ValueError(f"{path}: {len(body)} rows is not a whole number of chunks of {num_runs} runs")
+    cols = {}
+    for j, name in enumerate(header):
+        try:
+            a = np.array([float(r[j]) for r in body], np.float64)
+        except ValueError:
+            continue  # a label column that is not numeric
+        cols[name] = a.reshape(-1, num_runs).T
+    return cols
+
+
+def train_returns(path: Path, num_runs: int) -> list[float]:
+    """Per run: the paper's metric (:func:`lfjax.train.tail_return`) from ``metrics.csv``."""
+    from lfjax.trainer import tail_return
+
+    m = read_metrics(path, num_runs)
+    return [float(x) for x in tail_return(m["episodes"], m["return_mean"])]
+
+
+def _mean(xs) -> float:
+    xs = [x for x in xs if np.isfinite(x)]
+    return float(np.mean(xs)) if xs else float("nan")
+
+
+def summarize_grid(points: list[dict], labels: list[dict], final: list[float], train: list[float]) -> list[dict]:
+    """Per grid point: its values, and the final (eval) and training return of each of its seeds."""
+    out = []
+    for p, values in enumerate(points):
+        mine = [i for i, lab in enumerate(labels) if lab.get("point", 0) == p]
+        rets, trs = [final[i] for i in mine], [train[i] for i in mine]
+        out.append(
+            dict(
+                point=p,
+                **values,
+                final_return=rets,
+                final_return_mean=_mean(rets),
+                train_return=trs,
+                train_return_mean=_mean(trs),
+            )
+        )
+    return out

@@ -1,0 +1,87 @@
+"""The package's shape: no import cycle inside ``lfjax/``.
+
+Every import counts, also those inside functions or under ``if``: a lazy
+import only postpones a cycle to the first call, it does not remove it.
+"""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+PKG = Path(__file__).resolve().parents[1] / "lfjax"
+
+
+def module_name(path: Path) -> str:
+    parts = list(path.relative_to(PKG.parent).with_suffix("").parts)
+    if parts[-1] == "__init__":
+        parts.pop()
+    return ".".join(parts)
+
+
+def import_graph() -> dict[str, set[str]]:
+    """``{module: modules of lfjax it imports}`` from the source, without importing anything."""
+    files = {module_name(p): p for p in sorted(PKG.rglob("*.py"))}
+    graph: dict[str, set[str]] = {}
+    for name, path in files.items():
+        package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+        deps: set[str] = set()
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, ast.Import):
+                deps.update(a.name for a in node.names)
+            elif isinstance(node, ast.ImportFrom):
+                base = node.module or ""
+                if node.level:  # relative: from . import x, from ..y import z
+                    anchor = package.rsplit(".", node.level - 1)[0] if node.level > 1 else package
+                    base = f"{anchor}.{base}" if base else anchor
+                deps.add(base)
+                deps.update(f"{base}.{a.name}" for a in node.names)  # from pkg import submodule
+        graph[name] = {d for d in deps if d in files and d != name}
+    return graph
+
+
+def find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
+    """One cycle as ``[a, b, ..., a]``, or None."""
+    state: dict[str, int] = {}  # 1: on the current path, 2: done
+    path: list[str] = []
+
+    def visit(m: str) -> list[str] | None:
+        state[m] = 1
+        path.append(m)
+        for d in sorted(graph[m]):
+            if state.get(d) == 1:
+                return path[path.index(d) :] + [d]
+            if d not in state:
+                found = visit(d)
+                if found:
+                    return found
+        path.pop()
+        state[m] = 2
+        return None
+
+    for m in sorted(graph):
+        if m not in state:
+            found = visit(m)
+            if found:
+                return found
+    return None
+
+
+def test_graph_sees_function_level_imports():
+    graph = import_graph()
+    assert "lfjax.train" in graph and "lfjax.run" in graph
+    # lfjax.run imports the trainer only inside functions
+    assert "lfjax.trainer" in graph["lfjax.run"]
+    assert find_cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": set()}) == ["a", "b", "c", "a"]
+
+
+def test_no_import_cycle():
+    cycle = find_cycle(import_graph())
+    assert cycle is None, "import cycle in lfjax: " + " -> ".join(cycle)
+
+
+def test_io_and_trainer_stay_below_the_cli():
+    graph = import_graph()
+    cli = {"lfjax.run", "lfjax.train", "lfjax.merge", "lfjax.policy", "lfjax.evaluate"}
+    assert not graph["lfjax.store"] & cli, graph["lfjax.store"]
+    assert not graph["lfjax.trainer"] & (cli | {"lfjax.store"}), graph["lfjax.trainer"]
