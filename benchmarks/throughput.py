@@ -16,6 +16,7 @@ import json
 import os
 import platform
 import socket
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -270,7 +271,6 @@ print(json.dumps(bench_train(cfg, chunks=1)))
 def baseline_train(commit: str, env: str, tiny: dict) -> dict:
     """LF's training row (its own cpu preset) at an earlier commit, from a temporary
     git worktree, in a subprocess: the same sitting as today's row beside it."""
-    import subprocess
     import tempfile
 
     repo = Path(__file__).resolve().parent.parent
@@ -347,9 +347,16 @@ def bench_anchors(rows=ANCHOR_ROWS):
         r = bench_train(make_config(dict(AD_REF, **over)), chunks=1)
         key = (kind, tuple(sorted(args.items())))
         if key not in measured:  # the anchor right after the first lfjax row of its setting
-            a = anchors.ad_reference(found, **args) if kind == "ad" else anchors.minatar_dqn(found, **args)
-            measured[key] = a["env_steps_per_s"] if kind == "ad" else a["frames_per_s"]
-            print(a, flush=True)
+            try:
+                a = anchors.ad_reference(found, **args) if kind == "ad" else anchors.minatar_dqn(found, **args)
+            except (RuntimeError, subprocess.TimeoutExpired) as e:  # keep the sitting's other rows
+                print(f"anchor {kind} {args}: {e}", flush=True)
+                measured[key] = None
+            else:
+                measured[key] = a["env_steps_per_s"] if kind == "ad" else a["frames_per_s"]
+                print(a, flush=True)
+        if measured[key] is None:
+            continue
         r.update(label=label, anchor=kind, anchor_env_steps_per_s=measured[key])
         r["ratio"] = r["env_steps_per_s"] / r["anchor_env_steps_per_s"]
         out.append(r)
