@@ -160,7 +160,7 @@ def bench_updates(cfgs, spec, repeats, n=20):
 
 
 def bench_vmap_vs_loop(layers, spec, repeats, batch=256):
-    cfg = make_config(agent="lf", layers=layers, batch_size=batch)
+    cfg = make_config(agent="lf", layers=layers, batch_size=batch, layer_update="vmap")
     nspec = lf_mod.net_spec(cfg, spec.obs_dim, spec.num_actions)
     agent = make_agent(cfg, spec)
     params = agent.init(jax.random.key(0))
@@ -440,8 +440,11 @@ def main(argv=None):
             res["train"].append(bench_train(cfg, chunks=1))
             print(res["train"][-1], flush=True)
             if args.baseline and agent == "lf" and lu == "fused":
-                res["train"].append(baseline_train(args.baseline, env, tiny))
-                print(res["train"][-1], flush=True)
+                try:
+                    res["train"].append(baseline_train(args.baseline, env, tiny))
+                    print(res["train"][-1], flush=True)
+                except (RuntimeError, subprocess.CalledProcessError) as e:  # keep the sitting's other rows
+                    print(f"baseline {args.baseline}: {e}", flush=True)
     res["env_alone"] = [
         bench_env_alone(e, steps=200 if q else 2000) for e in (("breakout",) if q else ("breakout", "seaquest"))
     ]
