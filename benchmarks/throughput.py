@@ -189,12 +189,9 @@ def _seed_batched_run(cfg, donate=True):
     return t, fns, fns.init(k_init)
 
 
-def bench_train(cfg, repeats=1, chunks=2, donate=True):
-    """Env steps per second of the harness's train chunks (after warm-up and compile).
-
-    ``donate=False``: the chunks keep their input state (a second replay per call),
-    as lfjax's driver did before it donated; for the side-by-side row.
-    """
+def train_timer(cfg, donate=True):
+    """A compiled, warmed-up run: ``(row, time_chunk)``, where ``time_chunk()`` runs the
+    next train chunk and returns its env steps per second (all seeds)."""
     t, fns, state = _seed_batched_run(cfg, donate)
     warm, train = fns.warmup_chunk, fns.train_chunk
     for c in range(t.shape.warmup_chunks):
@@ -203,13 +200,16 @@ def bench_train(cfg, repeats=1, chunks=2, donate=True):
     state, m = train(state, t.shape.warmup_chunks)
     jax.block_until_ready(m)
     compile_s = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    for c in range(chunks):
-        state, m = train(state, t.shape.warmup_chunks + 1 + c)
-    jax.block_until_ready(m)
-    secs = time.perf_counter() - t0
-    steps = chunks * t.shape.chunk_steps * cfg.num_seeds
-    return dict(
+    box = dict(state=state, chunk=t.shape.warmup_chunks + 1)
+
+    def time_chunk() -> float:
+        t0 = time.perf_counter()
+        box["state"], m = train(box["state"], box["chunk"])
+        jax.block_until_ready(m)
+        box["chunk"] += 1
+        return t.shape.chunk_steps * cfg.num_seeds / (time.perf_counter() - t0)
+
+    row = dict(
         env=cfg.env,
         agent=cfg.agent,
         layer_update=cfg.layer_update if cfg.agent in ("lf", "ad") else "-",
@@ -219,9 +219,37 @@ def bench_train(cfg, repeats=1, chunks=2, donate=True):
         train_every=cfg.train_every,
         context=cfg.context,
         layers=list(cfg.layers),
-        env_steps_per_s=steps / secs,
         first_chunk_s_incl_compile=compile_s,
     )
+    return row, time_chunk
+
+
+def bench_train(cfg, repeats=1, chunks=2, donate=True):
+    """Env steps per second of the harness's train chunks (after warm-up and compile).
+
+    ``donate=False``: the chunks keep their input state (a second replay per call),
+    as lfjax's driver did before it donated; for the side-by-side row.
+    """
+    row, time_chunk = train_timer(cfg, donate)
+    secs = sum(1 / time_chunk() for _ in range(chunks))
+    return dict(row, env_steps_per_s=chunks / secs)
+
+
+def bench_train_rounds(cfgs, rounds=3, between=None):
+    """Rows timed in rounds (every row one chunk per round, so that a drift of the
+    machine's speed moves all rows alike); each row's median. ``between(i)`` runs
+    after round ``i`` (the baseline's subprocess, interleaved in time)."""
+    timers = [train_timer(c) for c in cfgs]
+    rates = [[] for _ in cfgs]
+    for i in range(rounds):
+        for r, (_, time_chunk) in zip(rates, timers, strict=True):
+            r.append(time_chunk())
+        if between is not None:
+            between(i)
+    return [
+        dict(row, env_steps_per_s=float(np.median(r)), env_steps_per_s_rounds=r)
+        for (row, _), r in zip(timers, rates, strict=True)
+    ]
 
 
 def bench_acting(cfg, chunks=2):
@@ -264,7 +292,7 @@ env, tiny = sys.argv[1], json.loads(sys.argv[2])
 cfg = make_config(agent="lf", env=env, progress=False, **tiny)
 if not tiny:
     cfg = make_config(dict(cfg.to_dict(), log_interval=8_000))
-print(json.dumps(bench_train(cfg, chunks=1)))
+print(json.dumps(bench_train(cfg, chunks=3)))
 """
 
 
@@ -433,18 +461,23 @@ def main(argv=None):
     tiny = dict(total_steps=4000, learning_starts=1000, log_interval=1000, layers=(16, 16)) if q else {}
     res["train"] = []
     for env in ("breakout",) if q else ("breakout", "seaquest"):
+        cfgs = []
         for agent, lu in (("lf", "fused"), ("lf", "loop"), ("lf", "vmap"), ("dqn", "vmap")):
             cfg = make_config(agent=agent, env=env, progress=False, layer_update=lu, **tiny)
-            if not q:
-                cfg = make_config(dict(cfg.to_dict(), log_interval=8_000))
-            res["train"].append(bench_train(cfg, chunks=1))
-            print(res["train"][-1], flush=True)
-            if args.baseline and agent == "lf" and lu == "fused":
+            cfgs.append(cfg if q else make_config(dict(cfg.to_dict(), log_interval=8_000)))
+        base = []
+
+        def baseline(i, env=env, base=base):
+            if args.baseline and i == 0:  # between the first and second rounds
                 try:
-                    res["train"].append(baseline_train(args.baseline, env, tiny))
-                    print(res["train"][-1], flush=True)
+                    base.append(baseline_train(args.baseline, env, tiny))
                 except (RuntimeError, subprocess.CalledProcessError) as e:  # keep the sitting's other rows
                     print(f"baseline {args.baseline}: {e}", flush=True)
+
+        rows = bench_train_rounds(cfgs, rounds=2 if q else 3, between=baseline)
+        res["train"] += rows[:1] + base + rows[1:]
+        for r in rows[:1] + base + rows[1:]:
+            print(r, flush=True)
     res["env_alone"] = [
         bench_env_alone(e, steps=200 if q else 2000) for e in (("breakout",) if q else ("breakout", "seaquest"))
     ]
