@@ -401,7 +401,12 @@ def main(argv=None):
         metavar="COMMIT",
         help="also time LF's training rows at COMMIT (a git worktree), in this sitting, beside today's",
     )
+    ap.add_argument("--render", metavar="JSON", help="only rewrite RESULTS.md from a results file of an earlier run")
     args = ap.parse_args(argv)
+    if args.render:
+        path = Path(args.render)
+        (Path(args.out) / "RESULTS.md").write_text(render_md(json.loads(path.read_text()), path.name))
+        return
     q = args.quick
     rep = 2 if q else 5
     spec = envs.make_env("breakout")
@@ -644,15 +649,24 @@ LIMITS = {
         "cores; and each cell adds its own small ops (the per-action tanh heads, LayerNorm, an optimiser "
         "step). On one core the gap narrows (python -m benchmarks.components under taskset -c 0)."
     ),
-    "train": "The update is ~90% of a training step at the cpu preset; see the update row.",
+    "train": (
+        "The update is most of a training step at the cpu preset (4 updates of 128 per vectorised step "
+        "of 16 envs); see the update rows. Seaquest's 6 actions make the heads a larger share, and its "
+        "env (~18k steps/s alone, 16 envs) about 5% of LF's step."
+    ),
     "ad": (
-        "AD's update at batch 32 spends about half its time in the Adam step over its ~1.9M "
-        "parameters, which is memory-bound (see the memory bandwidth above), and acting one env at a "
-        "time reads every parameter per env step (python -m benchmarks.components --agent ad "
-        "--layers 128,96,96 --batch 32)."
+        "AD's cell reads its whole input through 8 attention heads (w_z1, w_z2: ~5x an LF cell's MACs "
+        "at equal width) and at batch 32 its Adam step over ~1.9M parameters is memory-bound (the "
+        "bandwidth above); with burn-in every update runs the stack over 10 past steps first. Acting "
+        "one env at a time reads every parameter per env step (python -m benchmarks.components "
+        "--agent ad --layers 128,96,96 --batch 32)."
     ),
     "dqn_minatar": "One env, one update of 32 per env step: per-op dispatch of a small conv net.",
-    "baseline": "See the update row: the update is most of a training step.",
+    "baseline": (
+        "Removing the padded layout's slices and write-backs, the heads' transposes and the taken "
+        "action's scatter was the part of the update that was overhead; what is left is the chain of "
+        "products described for the update row, which no layout change removes."
+    ),
 }
 
 # issue 15: (anchor row label, required ratio)
