@@ -95,9 +95,7 @@ SWEEPS = {
             "ad-cpu": dict(agent="ad"),
             # the AD reference's replay ratio: batch 512 every 2 env steps (256 samples per env
             # step, 8x the cpu preset's; 8 updates per vectorised step of 16 envs), target every 1000
-            "lf-ref-ratio": dict(
-                agent="lf", layer_norm=True, batch_size=512, train_every=2, target_update_every=1000
-            ),
+            "lf-ref-ratio": dict(agent="lf", layer_norm=True, batch_size=512, train_every=2, target_update_every=1000),
         },
         curve_at=(100_000, 200_000, 300_000, 400_000, 500_000, 600_000, 1_000_000),
     ),
