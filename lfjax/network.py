@@ -9,7 +9,7 @@ Parameters come in two layouts, both read by :func:`cells_of`:
   update needs (``layer_update=loop|fused``). It saves the update from slicing
   the real corner out of the padding and writing it back, and its optimiser
   state holds no padding (with the input-major ``w_q``, LF's Breakout training
-  went from 1,200 to 1,557 env steps/s, benchmarks/NOTES.md). Within one time step the
+  went from 1,109 to 1,597 env steps/s in one sitting, benchmarks/RESULTS.md). Within one time step the
 pass is sequential (cell l needs h_t^{l-1}); across time, cell l reads cell
 l+1's activations from t-1 (forward connections). Every input a cell takes
 from another cell, or from the past, goes through ``stop_gradient``: no

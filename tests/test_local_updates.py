@@ -122,7 +122,7 @@ def test_fused_update_equals_vmapped_update(case):
     agents = {k: lf.make_lf_agent(dataclasses.replace(cfg, layer_update=k), 5, 3) for k in ("vmap", "fused")}
     out = {}
     for k, agent in agents.items():
-        layout = "stacked" if k == "vmap" else "cells"  # the layout each update keeps
+        layout = lf.layout_of(dataclasses.replace(cfg, layer_update=k))
         p0, t0 = (init_network(jax.random.key(i), spec, layout) for i in (0, 1))
         p, s = p0, agent.init_opt(p0)
         step = jax.jit(lambda p, s, agent=agent, t0=t0: agent.update(p, t0, s, batch))
