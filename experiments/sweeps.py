@@ -99,6 +99,34 @@ SWEEPS = {
         },
         curve_at=(100_000, 200_000, 300_000, 400_000, 500_000, 600_000, 1_000_000),
     ),
+    "ref-ratio": Sweep(
+        "ref-ratio",
+        "What bounds the bottom cell's Q at the AD reference's replay ratio on Asterix (asterix/lf-ref-ratio: "
+        "cell 0's mean Q 10 -> 233 by 100k while the return stayed at random, cell 2 bounded): the stored "
+        "context (h_{t-1}^{l+1} kept from acting time, stale by up to the replay's age, while s_{t+1} is seen in "
+        "the online h_t), the missing gradient clipping, or the target period? Runs to 150k: the runaway shows "
+        "by 50-70k.",
+        dict(
+            env="asterix",
+            agent="lf",
+            total_steps=150_000,
+            num_seeds=2,
+            checkpoint_every=50_000,
+            layer_norm=True,
+            batch_size=512,
+            train_every=2,
+            target_update_every=1000,
+        ),
+        {
+            "lf-nofwd": dict(forward_connections=False),  # no context at all
+            # Q = <w, h> / sqrt(W): a fresh cell's spread of Q across actions ~0.5 instead of ~6
+            "lf-scaled-q": dict(scaled_q=True),
+            "lf-clip": dict(max_grad_norm=1.0),  # AD's per-cell clipping
+            "lf-t4000": dict(target_update_every=4000),
+            "dqn": dict(agent="dqn"),  # the matched MLP (LayerNorm) at the same ratio
+        },
+        curve_at=(50_000, 100_000, 150_000),
+    ),
     "stability": Sweep(
         "stability",
         "Why LF without LayerNorm diverges (v1: every classic task, and Asterix at 630k): the forward-in-time "

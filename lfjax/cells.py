@@ -30,6 +30,12 @@ class CellSpec(NamedTuple):
     attention: str = "lf"  # "lf": tanh(W_q^a h + b_a); "ad": heads from u
     layer_norm: bool = False
     num_heads: int = 8
+    # Q = <w, h> / sqrt(W), as in scaled dot-product attention. With LayerNorm
+    # every unit of h has unit variance, so the unscaled Q of a fresh cell spreads
+    # across actions with std ~0.5 sqrt(W) (6 at W=128, against 0.15 without
+    # LayerNorm), and the max in the TD target turns that spread into an
+    # overestimate that the bootstrap compounds (experiments/FINDINGS.md s.1).
+    scaled_q: bool = False
 
 
 # ---------------------------------------------------------------------------
@@ -157,5 +163,7 @@ def cell_apply(p: dict, u: jax.Array, spec: CellSpec, out_mask: jax.Array | None
         z2 = jnp.einsum("d,dha->ha", u, p["w_z2"])
         w = jnp.tanh(standardise_rows(jnp.einsum("ha,hw->aw", z2, z1), mask))
     q = (w * mask) @ h
+    if spec.scaled_q:
+        q = q * jax.lax.rsqrt(jnp.sum(mask))
     chex.assert_shape(q, (spec.num_actions,))
     return h, q

@@ -81,6 +81,44 @@ def test_ad_cell_layer_norm_hand_values(jit):
     np.testing.assert_allclose(q, [-1.523188, 1.523188], atol=1e-4)
 
 
+def test_scaled_q_hand_values():
+    # the LF hand case above, divided by sqrt(W) = sqrt(2)
+    h, q = cell_apply(lf_params(), U, CellSpec(num_actions=2, attention="lf", scaled_q=True))
+    np.testing.assert_allclose(h, [0.5, 0.0], atol=1e-7)
+    np.testing.assert_allclose(q, np.array([0.2310585786, 0.0498339973]) / np.sqrt(2.0), atol=1e-6)
+
+
+@pytest.mark.parametrize("attention", ["lf", "ad"])
+def test_scaled_q_divides_by_the_real_width_when_padded(attention):
+    d_in, w = 5, 4
+    spec = CellSpec(num_actions=3, attention=attention, layer_norm=True, num_heads=2, scaled_q=True)
+    p = jax.tree.map(lambda x: x + 0.1, init_cell(jax.random.key(3), d_in, w, spec))
+    u = jax.random.normal(jax.random.key(4), (d_in,))
+    _, q = cell_apply(p, u, spec)
+    _, q_plain = cell_apply(p, u, spec._replace(scaled_q=False))
+    np.testing.assert_allclose(q, q_plain / 2.0, rtol=1e-5)
+    _, qp = cell_apply(pad_cell(p, 9, 7), jnp.pad(u, (0, 4)), spec, jnp.array([1.0] * w + [0.0] * 3))
+    np.testing.assert_allclose(qp, q, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("width", [64, 128])
+def test_a_fresh_layer_norm_cell_spreads_q_by_sqrt_width_unless_scaled(width):
+    """The overestimate behind the Asterix runaway (FINDINGS s.1): LayerNorm gives every
+    unit unit variance, so a fresh cell's Q differs across actions by ~0.5 sqrt(W), and
+    max_a Q(s', a) starts that far above the mean; scaled_q brings it to ~0.5 at any width."""
+    x = (jax.random.uniform(jax.random.key(5), (512, 400)) < 0.03).astype(jnp.float32)  # sparse, like MinAtar
+
+    def spread(spec):
+        p = init_cell(jax.random.key(6), 400, width, spec)
+        q = jax.vmap(lambda u: cell_apply(p, u, spec)[1])(x)
+        return float(jnp.mean(jnp.std(q, axis=1)))
+
+    ln = CellSpec(num_actions=5, layer_norm=True)
+    assert 0.35 * np.sqrt(width) < spread(ln) < 0.7 * np.sqrt(width)
+    assert spread(ln._replace(scaled_q=True)) < 0.7
+    assert spread(CellSpec(num_actions=5)) < 0.5  # the seed's cell without LayerNorm: small too
+
+
 @pytest.mark.parametrize(
     "spec",
     [

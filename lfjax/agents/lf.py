@@ -56,6 +56,7 @@ def net_spec(cfg, obs_dim: int, num_actions: int) -> NetSpec:
             attention=cfg.attention,
             layer_norm=cfg.layer_norm,
             num_heads=cfg.num_heads,
+            scaled_q=cfg.scaled_q,
         ),
         forward=cfg.forward_connections,
         input_skip=cfg.input_skip,
