@@ -22,6 +22,7 @@ import jax.numpy as jnp
 from benchmarks.throughput import fake_batch, timeit, updates_in_scan
 from lfjax import envs
 from lfjax.agents import lf, make_agent
+from lfjax.agents.dqn import matched_widths
 from lfjax.config import make_config
 from lfjax.network import network_step
 
@@ -43,7 +44,9 @@ def main(argv=None) -> dict:
         make_agent(make_config(agent=args.agent, layers=layers, batch_size=args.batch, layer_update=lu), spec)
         for lu in ("loop", "vmap", "fused")
     )
-    dqn = make_agent(make_config(layers=layers, batch_size=args.batch, agent="dqn"), spec)
+    # matched to this agent's parameter count (an AD cell has ~5x an LF cell's at the same width)
+    dqn_widths = matched_widths(agent.num_params, spec.obs_dim, spec.num_actions, layers)
+    dqn = make_agent(make_config(layers=layers, dqn_layers=dqn_widths, batch_size=args.batch, agent="dqn"), spec)
     ns = lf.net_spec(cfg, spec.obs_dim, spec.num_actions)
     p = vmap_agent.init(jax.random.key(0))  # the stacked layout (vmap)
     o = vmap_agent.init_opt(p)
