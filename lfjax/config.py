@@ -102,6 +102,7 @@ class Config:
     eval_per_cell: bool = True  # also evaluate each cell alone and means of cells 1..i
     log_interval: int = 0  # env steps per metrics row; 0: total_steps/100
     progress: bool = True
+    tensorboard: bool = False  # also every metrics row as scalars in out/tb/ (lfjax.tb; extra [tensorboard])
     checkpoint_every: int = 0  # env steps; 0: only the final checkpoint
     resume: str = ""
     # ---- sweeps and devices (lfjax.hyper, lfjax.sharding) -----------------

@@ -244,7 +244,12 @@ def run(cfg: Config, out: Path, resume: bool = False) -> dict:
         state = from_host(layout, host)
         print(f"lfjax: resuming {out} after {start * shape.chunk_steps} env steps", flush=True)
     keep = start * len(mine) if resume else None
-    writer = MetricsWriter(pdir / "metrics.csv", agent.num_cells, label_columns(cfg), keep_rows=keep)
+    tb = None
+    if cfg.tensorboard:
+        from lfjax.tb import TensorBoardWriter
+
+        tb = TensorBoardWriter(out / "tb", labels, label_columns(cfg), start * shape.chunk_steps if resume else None)
+    writer = MetricsWriter(pdir / "metrics.csv", agent.num_cells, label_columns(cfg), keep_rows=keep, tensorboard=tb)
     n_mine = len(mine)
     last_return = np.full(n_mine, np.nan)
     ck_every = max(1, cfg.checkpoint_every // shape.chunk_steps) if cfg.checkpoint_every else 0
@@ -449,6 +454,10 @@ def run_cli(argv: list[str]) -> int:
         from lfjax.envs import make_env
 
         make_agent(cfg, make_env(cfg.env, cfg.sticky_prob, cfg.max_episode_steps))
+        if cfg.tensorboard:
+            from lfjax.tb import summary_writer_class
+
+            summary_writer_class()  # tensorboardX installed, or one line saying how
         if out is None:
             out = prepare_out_dir(cfg)
     except ConfigError as e:

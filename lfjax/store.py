@@ -139,9 +139,13 @@ class MetricsWriter:
     are the run's label (``seed``; or ``point``, the swept values, ``seed``).
     """
 
-    def __init__(self, path: Path, num_cells: int, label_cols: list[str], keep_rows: int | None = None):
-        """``keep_rows``: resume, keeping that many data rows (those of the checkpoint)."""
+    def __init__(
+        self, path: Path, num_cells: int, label_cols: list[str], keep_rows: int | None = None, tensorboard=None
+    ):
+        """``keep_rows``: resume, keeping that many data rows (those of the checkpoint).
+        ``tensorboard``: a :class:`lfjax.tb.TensorBoardWriter` that gets every row too."""
         self.label_cols = label_cols
+        self.tensorboard = tensorboard
         self.cols = label_cols + ["env_steps", "episodes", "return_mean", "length_mean", "epsilon"]
         self.cols += [f"loss_cell{i}" for i in range(num_cells)]
         self.cols += [f"q_mean_cell{i}" for i in range(num_cells)]
@@ -157,19 +161,31 @@ class MetricsWriter:
             self.f = open(path, "a", newline="")
             self.w = csv.writer(self.f)
 
-    def write(self, m, labels: list[dict]) -> None:
-        """``m``: ChunkMetrics of this process's runs (numpy rows); ``labels``: one per row written."""
+    def rows(self, m, labels: list[dict]) -> list[dict]:
+        """The rows of a chunk, ``{column: value}``, one per label."""
         m = {k: np.asarray(v) for k, v in m._asdict().items()}
+        out = []
         for i, label in enumerate(labels):
             row = [label[c] for c in self.label_cols] + [int(m["env_steps"][i]), int(m["episodes"][i])]
             row += [float(m[k][i]) for k in ("return_mean", "length_mean", "epsilon")]
             row += [float(x) for x in m["loss"][i]] + [float(x) for x in m["q_mean"][i]]
             row += [float(x) for x in m["h_norm"][i]]
-            self.w.writerow(row)
+            out.append(dict(zip(self.cols, row, strict=True)))
+        return out
+
+    def write(self, m, labels: list[dict]) -> None:
+        """``m``: ChunkMetrics of this process's runs (numpy rows); ``labels``: one per row written."""
+        rows = self.rows(m, labels)
+        for row in rows:
+            self.w.writerow(row.values())
         self.f.flush()
+        if self.tensorboard is not None:
+            self.tensorboard.write(rows)
 
     def close(self) -> None:
         self.f.close()
+        if self.tensorboard is not None:
+            self.tensorboard.close()
 
 
 def read_metrics(path: Path, num_runs: int) -> dict[str, np.ndarray]:

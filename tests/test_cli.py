@@ -1,6 +1,7 @@
 """The command line as a user runs it: outputs, bad input, same seed same result."""
 
 import csv
+import importlib.util
 import json
 import subprocess
 import sys
@@ -33,10 +34,14 @@ def run_cli(*args, cwd=None):
     )
 
 
+# With the tensorboard extra installed the smoke run also writes out/tb/ (checked below).
+HAVE_TB = importlib.util.find_spec("tensorboardX") is not None and importlib.util.find_spec("tensorboard") is not None
+
+
 @pytest.fixture(scope="module")
 def smoke_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("run") / "out"
-    res = run_cli(*TINY, f"out={out}", "progress=false")
+    res = run_cli(*TINY, f"out={out}", "progress=false", *(["tensorboard=true"] if HAVE_TB else []))
     assert res.returncode == 0, res.stderr
     return out, res
 
@@ -70,6 +75,15 @@ def test_smoke_run_writes_every_output(smoke_run):
     assert np.isfinite(float(rows[-1]["loss_cell1"]))
     assert (out / "checkpoint" / "params.msgpack").stat().st_size > 0
     assert "final_return" in res.stdout
+
+
+@pytest.mark.skipif(not HAVE_TB, reason="the tensorboard extra is not installed: pip install -e '.[tensorboard]'")
+def test_cli_tensorboard_holds_every_metrics_row(smoke_run):
+    from tests.test_tensorboard import assert_events_hold_rows
+
+    out, _ = smoke_run
+    assert sorted(p.name for p in (out / "tb").iterdir()) == ["seed0", "seed1"]
+    assert_events_hold_rows(out, 2)
 
 
 def test_cli_matches_pure_train_and_is_reproducible(smoke_run):
