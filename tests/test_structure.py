@@ -85,3 +85,59 @@ def test_io_and_trainer_stay_below_the_cli():
     cli = {"lfjax.run", "lfjax.train", "lfjax.merge", "lfjax.policy", "lfjax.evaluate"}
     assert not graph["lfjax.store"] & cli, graph["lfjax.store"]
     assert not graph["lfjax.trainer"] & (cli | {"lfjax.store"}), graph["lfjax.trainer"]
+
+
+# Import names whose distribution is named otherwise, for packages not installed here.
+DIST_OF = {"PIL": "pillow", "sklearn": "scikit-learn", "tensorboardX": "tensorboardX"}
+
+
+def third_party_imports(roots=("lfjax", "experiments", "benchmarks", "tests")) -> dict[str, set[str]]:
+    """``{top-level module: files}`` of every import that is neither stdlib nor the project's own."""
+    import sys
+
+    own = set(roots)
+    found: dict[str, set[str]] = {}
+    for root in roots:
+        for path in sorted((PKG.parent / root).rglob("*.py")):
+            for node in ast.walk(ast.parse(path.read_text(), str(path))):
+                if isinstance(node, ast.Import):
+                    names = [a.name for a in node.names]
+                elif isinstance(node, ast.ImportFrom) and not node.level:
+                    names = [node.module]
+                else:
+                    continue
+                for name in names:
+                    top = name.split(".")[0]
+                    if top not in sys.stdlib_module_names and top not in own and top != "__future__":
+                        found.setdefault(top, set()).add(str(path.relative_to(PKG.parent)))
+    return found
+
+
+def declared_distributions() -> set[str]:
+    """Normalised names of every requirement in pyproject.toml: dependencies and all extras."""
+    import re
+    import tomllib
+
+    project = tomllib.loads((PKG.parent / "pyproject.toml").read_text())["project"]
+    reqs = list(project["dependencies"])
+    for extra in project.get("optional-dependencies", {}).values():
+        reqs += extra
+    return {re.sub(r"[-_.]+", "-", re.match(r"[A-Za-z0-9._-]+", r).group(0)).lower() for r in reqs}
+
+
+def test_every_imported_package_is_declared():
+    """Every third-party package that the code imports is in pyproject.toml (none only
+    arrives as another's dependency, as scipy did through jax)."""
+    import importlib.metadata
+    import re
+
+    installed = importlib.metadata.packages_distributions()
+    declared = declared_distributions()
+    imports = third_party_imports()
+    assert {"jax", "numpy", "scipy", "pytest"} <= set(imports)  # the scan sees the code's imports
+    missing = {}
+    for module, files in imports.items():
+        dists = installed.get(module) or [DIST_OF.get(module, module)]
+        if not {re.sub(r"[-_.]+", "-", d).lower() for d in dists} & declared:
+            missing[module] = sorted(files)
+    assert not missing, f"imported but not declared in pyproject.toml: {missing}"
