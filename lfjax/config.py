@@ -30,9 +30,11 @@ CHOICES = {
     "attention": ("lf", "ad"),
     "act_on": ("top", "mean"),
     "loss": ("mse", "huber"),
-    "optimizer": ("adam", "rmsprop"),
+    "optimizer": ("adam", "rmsprop", "radam"),
     "context": ("stored", "burn_in"),
     "layer_update": ("vmap", "loop", "fused"),
+    "learner": ("replay", "pqn"),
+    "lr_decay": ("none", "linear"),
 }
 
 
@@ -95,6 +97,16 @@ class Config:
     eps_fraction: float = 0.1  # of total_steps, linear decay
     context: str = "stored"  # how a sampled transition gets h_{t-1}
     context_len: int = 10  # burn-in steps when context=burn_in
+    # ---- learner (lfjax.pqn) ----------------------------------------------
+    # replay: the replay buffer and target network above; pqn: no replay, no target
+    # network: num_envs envs step rollout_steps steps, every cell's Q(lambda) targets
+    # from its own Q-values, then num_epochs x num_minibatches updates (PQN)
+    learner: str = "replay"
+    rollout_steps: int = 32  # pqn: T, vectorised env steps per rollout
+    num_epochs: int = 2  # pqn: K passes over each rollout
+    num_minibatches: int = 32  # pqn: M minibatches per pass (of rollout_steps*num_envs/M samples)
+    td_lambda: float = 0.65  # pqn: lambda of the Q(lambda) targets (0: one-step Q-learning)
+    lr_decay: str = "none"  # linear: lr decays linearly to 0 over the run's updates
     # ---- evaluation, logging, outputs -------------------------------------
     eval_episodes: int = 64
     eval_epsilon: float = 0.05
@@ -271,6 +283,53 @@ _CPU_CLASSIC: dict[str, dict] = {
 }
 
 
+# learner=pqn: PQN's published settings (Gallici et al. 2024; purejaxql's
+# pqn_minatar.yaml and pqn_cartpole.yaml), applied after the preset, for every agent
+# (the cells' widths stay the preset's). MinAtar: 10M steps, 128 envs x 32 steps,
+# 2 epochs x 32 minibatches, RAdam lr 5e-4 decayed linearly to 0, gradients clipped
+# at norm 10 (per cell for LF/AD), gamma 0.99, lambda 0.65, LayerNorm, epsilon 1 ->
+# 0.05 over the first 10% of the run. PQN tests greedily: summary.json's
+# greedy_return; final_return keeps eval_epsilon (0.05) to compare with the replay
+# learner. Classic control (its CartPole settings, without their reward scale 0.1):
+# 500k steps, 32 envs x 64 steps, 4 epochs x 16 minibatches, lr 1e-4, lambda 0.95,
+# epsilon 1 -> 0.2 over 20%.
+_PQN = dict(
+    optimizer="radam",
+    max_grad_norm=10.0,
+    lr_decay="linear",
+    gamma=0.99,
+    layer_norm=True,
+    eps_start=1.0,
+    double_q=False,  # no target network: each cell bootstraps on its own max_a Q^l
+)
+LEARNER_OVERRIDES: dict[tuple[str, str], dict] = {
+    ("pqn", "minatar"): dict(
+        _PQN,
+        total_steps=10_000_000,
+        num_envs=128,
+        rollout_steps=32,
+        num_epochs=2,
+        num_minibatches=32,
+        lr=5e-4,
+        td_lambda=0.65,
+        eps_end=0.05,
+        eps_fraction=0.1,
+    ),
+    ("pqn", "classic"): dict(
+        _PQN,
+        total_steps=500_000,
+        num_envs=32,
+        rollout_steps=64,
+        num_epochs=4,
+        num_minibatches=16,
+        lr=1e-4,
+        td_lambda=0.95,
+        eps_end=0.2,
+        eps_fraction=0.2,
+    ),
+}
+
+
 def preset_overrides(agent: str, preset: str, family: str) -> dict:
     """The preset's values for this agent and task family (``minatar`` or ``classic``)."""
     base = dict(PRESET_OVERRIDES.get((agent, preset), {}))
@@ -439,6 +498,9 @@ def make_config(overrides: dict | None = None, **kwargs) -> Config:
     values: dict = {}
     values.update(AGENT_DEFAULTS[agent])
     values.update(preset_overrides(agent, preset, env_family(env)))
+    learner = user.get("learner", Config.learner)
+    _check_choice("learner", learner)
+    values.update(LEARNER_OVERRIDES.get((learner, env_family(env)), {}))
     values.update(user)
     if "learning_starts" not in user:
         # A preset's replay warm-up is sized for its own budget; a short run
@@ -471,6 +533,9 @@ def validate(cfg: Config) -> None:
     for key in (
         "total_steps",
         "num_seeds",
+        "rollout_steps",
+        "num_epochs",
+        "num_minibatches",
         "num_envs",
         "batch_size",
         "buffer_size",
@@ -508,9 +573,16 @@ def validate(cfg: Config) -> None:
     )
     k, u = divmod(cfg.train_every, cfg.num_envs), divmod(cfg.num_envs, cfg.train_every)
     _check(
-        k[1] == 0 or u[1] == 0,
+        cfg.learner != "replay" or k[1] == 0 or u[1] == 0,
         f"train_every={cfg.train_every} and num_envs={cfg.num_envs}: one must divide the other",
     )
+    _check(0.0 <= cfg.td_lambda <= 1.0, f"td_lambda={cfg.td_lambda}: must be in [0, 1]")
+    if cfg.learner == "pqn":
+        n = cfg.rollout_steps * cfg.num_envs
+        _check(
+            n % cfg.num_minibatches == 0,
+            f"num_minibatches={cfg.num_minibatches} must divide rollout_steps*num_envs={n} (learner=pqn)",
+        )
     _check(cfg.devices >= 0, f"devices={cfg.devices}: must be >= 0 (0 = all visible devices)")
     for name, vals in cfg.sweep:
         for v in vals:  # every grid point must be a valid config of its own
@@ -542,6 +614,8 @@ class RunShape:
 
 
 def run_shape(cfg: Config) -> RunShape:
+    if cfg.learner == "pqn":
+        return _pqn_run_shape(cfg)
     acts = max(1, cfg.train_every // cfg.num_envs)
     updates = max(1, cfg.num_envs // cfg.train_every)
     block_steps = acts * cfg.num_envs
@@ -567,5 +641,30 @@ def run_shape(cfg: Config) -> RunShape:
         chunk_steps=chunk_steps,
         num_chunks=num_chunks,
         warmup_chunks=warmup,
+        total_steps=num_chunks * chunk_steps,
+    )
+
+
+def _pqn_run_shape(cfg: Config) -> RunShape:
+    """learner=pqn: a block is one rollout (rollout_steps vectorised steps) and its
+    num_epochs x num_minibatches updates; no warm-up."""
+    block_steps = cfg.rollout_steps * cfg.num_envs
+    interval = cfg.log_interval or max(block_steps, cfg.total_steps // 100)
+    bpc = max(1, interval // block_steps)
+    chunk_steps = bpc * block_steps
+    num_chunks = cfg.total_steps // chunk_steps
+    if num_chunks < 1:
+        raise ConfigError(
+            f"total_steps={cfg.total_steps}: learner=pqn needs at least one rollout of "
+            f"rollout_steps*num_envs={block_steps} env steps"
+        )
+    return RunShape(
+        acts_per_block=cfg.rollout_steps,
+        updates_per_block=cfg.num_epochs * cfg.num_minibatches,
+        block_steps=block_steps,
+        blocks_per_chunk=bpc,
+        chunk_steps=chunk_steps,
+        num_chunks=num_chunks,
+        warmup_chunks=0,
         total_steps=num_chunks * chunk_steps,
     )

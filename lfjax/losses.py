@@ -48,3 +48,46 @@ def td_loss(td: jax.Array, kind: str) -> jax.Array:
         abs_td = jnp.abs(td)
         return jnp.where(abs_td <= 1.0, 0.5 * jnp.square(td), abs_td - 0.5)
     raise ValueError(f"loss={kind!r}; accepted: mse, huber")
+
+
+def lambda_returns(r_t: jax.Array, discount_t: jax.Array, v_t: jax.Array, lambda_t: jax.Array) -> jax.Array:
+    """λ-returns over one time series ``[T]``, computed backward (rlax's convention).
+
+    ``G_t = r_t + discount_t * ((1 - lambda_t) * v_t + lambda_t * G_{t+1})``, where
+    ``v_t`` is the value of the state after step t (the state ``r_t`` and
+    ``discount_t`` come with) and the series bootstraps at its end:
+    ``G_{T-1} = r_{T-1} + discount_{T-1} * v_{T-1}``. ``lambda_t`` is a scalar or
+    ``[T]``; ``lambda_t = 0`` at a step cuts the return there (one-step target),
+    which is how an episode end inside the series is handled (see
+    :func:`q_lambda_returns`).
+    """
+    chex.assert_rank([r_t, discount_t, v_t], 1)
+    chex.assert_equal_shape([r_t, discount_t, v_t])
+    lambda_t = jnp.broadcast_to(jnp.asarray(lambda_t, v_t.dtype), v_t.shape)
+
+    def body(g, inp):
+        r, d, v, lam = inp
+        g = r + d * ((1.0 - lam) * v + lam * g)
+        return g, g
+
+    _, g = jax.lax.scan(body, v_t[-1], (r_t, discount_t, v_t, lambda_t), reverse=True)
+    return g
+
+
+def q_lambda_returns(
+    r_t: jax.Array, discount_t: jax.Array, q_t: jax.Array, lambda_: float | jax.Array, episode_end_t: jax.Array
+) -> jax.Array:
+    """Peng's Q(λ) targets ``[T]`` of one env's rollout, as PQN computes them.
+
+    ``q_t [T, A]`` are the Q-values of the state after each step (for a step
+    that ended an episode: of its final observation, not of the reset one);
+    ``discount_t = gamma * (1 - terminated_t)``; ``episode_end_t`` is
+    terminated or truncated. The return never runs across an episode end: there
+    ``lambda`` is 0, so a terminal step's target is ``r_t`` and a truncated
+    step's is ``r_t + gamma * max_a q_t`` (truncation bootstraps). With
+    ``lambda_ = 0`` this is the one-step Q-learning target at every step.
+    """
+    chex.assert_rank([r_t, discount_t, q_t, episode_end_t], [1, 1, 2, 1])
+    chex.assert_equal_shape_prefix([r_t, discount_t, q_t, episode_end_t], 1)
+    lambda_t = lambda_ * (1.0 - episode_end_t.astype(q_t.dtype))
+    return lambda_returns(r_t, discount_t, jnp.max(q_t, axis=-1), lambda_t)

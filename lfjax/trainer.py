@@ -6,6 +6,11 @@ Structure of a run (all static, decided from the config before tracing)::
     chunk = blocks_per_chunk blocks      -> one metrics row
     block = acts_per_block vectorised env steps, then updates_per_block updates
 
+With ``learner=pqn`` (:mod:`lfjax.pqn`) a block is one rollout of
+``rollout_steps`` vectorised steps and its epochs of minibatch updates, with
+no replay, no target network and no warm-up; the env step, the chunk, its
+metrics, the evaluation and the CLI's driver are the same.
+
 The update schedule is part of the loop structure rather than a traced
 ``lax.cond``: under ``vmap`` over seeds a ``cond`` would run both branches.
 
@@ -27,7 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from lfjax import envs, replay
+from lfjax import envs, pqn, replay
 from lfjax.agents import Agent, make_agent
 from lfjax.config import Config, RunShape, run_shape
 from lfjax.hyper import Hyper, from_config
@@ -50,6 +55,20 @@ class TrainState(NamedTuple):
     num_updates: jax.Array  # [] int32
     key: jax.Array
     hyper: Hyper  # the run's traced settings (one grid point of a sweep)
+
+
+class EnvStep(NamedTuple):
+    """One vectorised env step, leaves ``[E, ...]``: what both learners learn from."""
+
+    obs: jax.Array  # s_t
+    context: Any  # h_{t-1} the action was taken in
+    is_first: jax.Array  # s_t starts an episode
+    action: jax.Array
+    reward: jax.Array
+    terminated: jax.Array
+    truncated: jax.Array
+    next_obs: jax.Array  # s_{t+1}: the final observation where the episode ended
+    next_context: Any  # h_t, before the reset at an episode end: the context s_{t+1} is seen in
 
 
 class ChunkMetrics(NamedTuple):
@@ -200,6 +219,7 @@ def make_trainer(cfg: Config, env: envs.EnvSpec | None = None) -> Trainer:
         env = envs.make_env(cfg.env, cfg.sticky_prob, cfg.max_episode_steps)
     agent = make_agent(cfg, env)
     n_env = cfg.num_envs
+    use_replay = cfg.learner == "replay"
     buffer = replay.make_buffer(cfg.buffer_size, n_env, cfg.batch_size, agent.seq_len)
     epsilon = linear_epsilon(shape.total_steps, shape.warmup_chunks * shape.chunk_steps)
     head_names, heads = policy_heads(agent.num_cells, cfg.act_on, cfg.eval_per_cell)
@@ -214,9 +234,9 @@ def make_trainer(cfg: Config, env: envs.EnvSpec | None = None) -> Trainer:
         item = replay.example_item(env.obs_dim, env.obs_dtype, agent.context_shape)
         return TrainState(
             params=params,
-            target_params=params,
+            target_params=params if use_replay else (),  # pqn: no target network
             opt_state=agent.init_opt(params),
-            buffer_state=buffer.init(item),
+            buffer_state=buffer.init(item) if use_replay else (),  # pqn: no replay
             env_state=env_state,
             obs=obs,
             context=_broadcast(agent.init_context(), n_env),
@@ -229,9 +249,9 @@ def make_trainer(cfg: Config, env: envs.EnvSpec | None = None) -> Trainer:
             hyper=from_config(cfg) if hyper is None else jax.tree.map(jnp.float32, hyper),
         )
 
-    # ---- one vectorised env step -------------------------------------------
-    def act_step(ts: TrainState, t):
-        # t: unbatched index of this vectorised step in the run (replay slot).
+    # ---- one vectorised env step (both learners) ----------------------------
+    def env_step(ts: TrainState):
+        """epsilon-greedy on the acting head, one step of every env: (state, EnvStep, stats)."""
         key, k_act, k_env = jax.random.split(ts.key, 3)
         eps = epsilon(ts.env_steps, ts.hyper)
         q, ctx_new = act_batch(ts.params, ts.context, ts.obs)  # [E, C, A]
@@ -239,14 +259,16 @@ def make_trainer(cfg: Config, env: envs.EnvSpec | None = None) -> Trainer:
         action = jax.vmap(epsilon_greedy, in_axes=(0, 0, None))(jax.random.split(k_act, n_env), q_act, eps)
         obs, env_state, reward, terminated, truncated, final_obs = envs.step(env, k_env, ts.env_state, action)
         done = terminated | truncated
-        tr = replay.Transition(
-            obs=ts.obs.astype(env.obs_dtype),
+        step = EnvStep(
+            obs=ts.obs,
+            context=ts.context,
+            is_first=ts.is_first,
             action=action.astype(jnp.int32),
             reward=reward,
             terminated=terminated,
-            next_obs=final_obs.astype(env.obs_dtype),
-            is_first=ts.is_first,
-            context=ts.context.h.astype(replay.CONTEXT_DTYPE) if stored else None,
+            truncated=truncated,
+            next_obs=final_obs,
+            next_context=ctx_new,
         )
         ep_return = ts.ep_return + reward
         ep_length = ts.ep_length + 1
@@ -257,7 +279,6 @@ def make_trainer(cfg: Config, env: envs.EnvSpec | None = None) -> Trainer:
             activation_norm(ctx_new, agent.num_cells),
         )
         ts = ts._replace(
-            buffer_state=buffer.add(ts.buffer_state, tr, t),
             env_state=env_state,
             obs=obs,
             context=_reset_where(done, ctx_new),
@@ -267,7 +288,22 @@ def make_trainer(cfg: Config, env: envs.EnvSpec | None = None) -> Trainer:
             env_steps=ts.env_steps + n_env,
             key=key,
         )
-        return ts, stats
+        return ts, step, stats
+
+    def act_step(ts: TrainState, t):
+        # t: unbatched index of this vectorised step in the run (replay slot).
+        buffer_state = ts.buffer_state
+        ts, s, stats = env_step(ts)
+        tr = replay.Transition(
+            obs=s.obs.astype(env.obs_dtype),
+            action=s.action,
+            reward=s.reward,
+            terminated=s.terminated,
+            next_obs=s.next_obs.astype(env.obs_dtype),
+            is_first=s.is_first,
+            context=s.context.h.astype(replay.CONTEXT_DTYPE) if stored else None,
+        )
+        return ts._replace(buffer_state=buffer.add(buffer_state, tr, t)), stats
 
     def update_step(ts: TrainState, t_written):
         key, k_sample = jax.random.split(ts.key)
@@ -276,7 +312,7 @@ def make_trainer(cfg: Config, env: envs.EnvSpec | None = None) -> Trainer:
         ts = ts._replace(params=params, opt_state=opt_state, num_updates=ts.num_updates + 1, key=key)
         return ts, m
 
-    def make_chunk(with_updates: bool):
+    def replay_block(with_updates: bool):
         def block(ts: TrainState, t0):
             steps_before = ts.env_steps
             ts_acts = t0 + jnp.arange(shape.acts_per_block)
@@ -294,6 +330,44 @@ def make_trainer(cfg: Config, env: envs.EnvSpec | None = None) -> Trainer:
                 losses = qs = jnp.zeros((c,), jnp.float32)
             return ts, (*stats, losses, qs)
 
+        return block
+
+    # ---- learner=pqn: one rollout, its Q(lambda) targets, its epochs (lfjax.pqn) ----
+    total_updates = shape.num_chunks * shape.blocks_per_chunk * shape.updates_per_block
+    q_rollout = jax.vmap(act_batch, in_axes=(None, 0, 0))  # [T, E] states
+
+    def lr_scale(n):
+        if cfg.lr_decay == "linear":  # PQN's: lr at update n is lr * (1 - n / total)
+            return jnp.maximum(0.0, 1.0 - n.astype(jnp.float32) / total_updates)
+        return jnp.float32(1.0)
+
+    def pqn_block(ts: TrainState, t0):
+        def one(ts, _):
+            ts, s, stats = env_step(ts)
+            return ts, (s, stats)
+
+        ts, (ro, (ret, eps_done, lens, h_norm)) = jax.lax.scan(one, ts, None, length=shape.acts_per_block)
+        q_next, _ = q_rollout(ts.params, ro.next_context, ro.next_obs)  # [T, E, C, A], rollout params
+        y = pqn.cell_lambda_targets(ro.reward, ro.terminated, ro.truncated, q_next, ts.hyper.gamma, cfg.td_lambda)
+        samples = pqn.flatten(pqn.Samples(obs=ro.obs, context=ro.context, action=ro.action, y=y))
+        key, k_epochs = jax.random.split(ts.key)
+        n0 = ts.num_updates
+        params, opt_state, m = pqn.epochs(
+            agent.fit,
+            ts.params,
+            ts.opt_state,
+            samples,
+            k_epochs,
+            cfg.num_epochs,
+            cfg.num_minibatches,
+            ts.hyper,
+            lambda i: lr_scale(n0 + i),
+        )
+        ts = ts._replace(params=params, opt_state=opt_state, num_updates=n0 + shape.updates_per_block, key=key)
+        stats = (jnp.sum(ret), jnp.sum(eps_done), jnp.sum(lens), jnp.max(h_norm, 0))
+        return ts, (*stats, jnp.sum(m.loss, (0, 1)), jnp.sum(m.q_mean, (0, 1)))
+
+    def make_chunk(block, with_updates: bool):
         def chunk(ts: TrainState, index: jax.Array):
             """Chunk number ``index`` of the run (an unbatched int: vmap with in_axes None)."""
             t0 = index * shape.blocks_per_chunk * shape.acts_per_block
@@ -382,8 +456,9 @@ def make_trainer(cfg: Config, env: envs.EnvSpec | None = None) -> Trainer:
         head_names=head_names,
         heads=heads,
         init=init,
-        warmup_chunk=make_chunk(False),
-        train_chunk=make_chunk(True),
+        # pqn has no warm-up (RunShape.warmup_chunks = 0): its warmup_chunk is never run
+        warmup_chunk=make_chunk(replay_block(False), False) if use_replay else make_chunk(pqn_block, True),
+        train_chunk=make_chunk(replay_block(True), True) if use_replay else make_chunk(pqn_block, True),
         evaluate=evaluate,
     )
 
@@ -435,9 +510,11 @@ def make_train(cfg: Config, env: envs.EnvSpec | None = None):
         """One run; ``hyper`` (traced) overrides the config's lr, gamma and epsilon schedule."""
         k_init, k_eval = split_run_key(key)
         ts = t.init(k_init, hyper)
-        ts, m_warm = scan_chunks(t.warmup_chunk, ts, 0, s.warmup_chunks)
-        ts, m_train = scan_chunks(t.train_chunk, ts, s.warmup_chunks, s.num_chunks)
-        metrics = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), m_warm, m_train)
+        if s.warmup_chunks:
+            ts, m_warm = scan_chunks(t.warmup_chunk, ts, 0, s.warmup_chunks)
+        ts, metrics = scan_chunks(t.train_chunk, ts, s.warmup_chunks, s.num_chunks)
+        if s.warmup_chunks:
+            metrics = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), m_warm, metrics)
         return TrainOutput(state=ts, metrics=metrics, eval=t.evaluate(ts.params, k_eval))
 
     return train

@@ -22,6 +22,13 @@ class Agent(NamedTuple):
     gradient step on a sampled ``Transition`` with leaves ``[B, S, ...]``;
     ``hyper`` (:class:`lfjax.hyper.Hyper`) carries the traced lr and gamma,
     ``None`` takes them from the config.
+
+    ``fit(params, opt_state, obs [B, D], ctx [B, ...], a [B], y [B, C], hyper=None)``
+    is one gradient step of every cell (head) towards targets ``y`` that the
+    caller computed (learner=pqn's Q(lambda) targets, :mod:`lfjax.pqn`): the
+    same local losses as ``update`` without its replay targets. ``ctx`` is the
+    context h_{t-1} each sample was acted in (kept, not recomputed); the input
+    a cell takes from the cell below is recomputed from ``obs`` with ``params``.
     """
 
     name: str
@@ -35,6 +42,7 @@ class Agent(NamedTuple):
     context_shape: tuple[int, ...] | None  # what the replay stores with context=stored
     seq_len: int  # S of a sampled window
     num_params: int  # trainable parameters (padding excluded)
+    fit: Callable[..., tuple[Any, Any, UpdateMetrics]] | None = None
 
 
 def make_optimizer(cfg) -> optax.GradientTransformation:
@@ -49,6 +57,8 @@ def make_optimizer(cfg) -> optax.GradientTransformation:
         chain.append(optax.clip_by_global_norm(cfg.max_grad_norm))
     if cfg.optimizer == "adam":
         chain.append(optax.scale_by_adam(b1=cfg.adam_b1, b2=cfg.adam_b2, eps=cfg.adam_eps))
+    elif cfg.optimizer == "radam":  # PQN's (optax.radam is this, then scale(-lr))
+        chain.append(optax.scale_by_radam(b1=cfg.adam_b1, b2=cfg.adam_b2, eps=cfg.adam_eps))
     elif cfg.rms_centered:
         # eps outside the sqrt, as in PyTorch's RMSprop (the MinAtar paper's).
         chain.append(optax.scale_by_stddev(decay=cfg.rms_decay, eps=cfg.rms_eps, eps_in_sqrt=False))

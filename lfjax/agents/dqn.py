@@ -115,6 +115,10 @@ def make_dqn_agent(cfg, obs_dim: int, obs_shape: tuple[int, ...], num_actions: i
             y = jax.vmap(losses.double_q_target)(r_t, discount_t, q_t_value, net.apply(params, x_t))
         else:
             y = jax.vmap(losses.q_learning_target)(r_t, discount_t, q_t_value)
+        return step(params, opt_state, x_tm1, a_tm1, y, lr)
+
+    def step(params, opt_state, x_tm1, a_tm1, y, lr):
+        """One backprop step of the whole net towards targets ``y [B]``."""
 
         def loss_fn(p):
             q_tm1 = net.apply(p, x_tm1)
@@ -126,6 +130,11 @@ def make_dqn_agent(cfg, obs_dim: int, obs_shape: tuple[int, ...], num_actions: i
         direction, opt_state = opt.update(grads, opt_state, params)
         params = apply_updates(params, direction, lr)
         return params, opt_state, UpdateMetrics(loss=loss[None], q_mean=q_mean[None])
+
+    def fit(params, opt_state, obs, ctx, a, y, hyper=None):
+        """learner=pqn: towards given targets ``y [B, 1]`` (one head)."""
+        lr = cfg.lr if hyper is None else hyper.lr
+        return step(params, opt_state, obs.astype(jnp.float32), a, y[:, 0], lr)
 
     n = count_params(jax.eval_shape(init, jax.random.key(0)))
     return Agent(
@@ -140,4 +149,5 @@ def make_dqn_agent(cfg, obs_dim: int, obs_shape: tuple[int, ...], num_actions: i
         context_shape=None,
         seq_len=1,
         num_params=n,
+        fit=fit,
     )

@@ -173,6 +173,15 @@ def fused_grads(
     ctx = sampled_context(params, spec, batch, mode)
     x_t = batch.obs[:, -1].astype(jnp.float32)  # [B, D]
     a_tm1 = batch.action[:, -1]
+    ctx_t, qs, vjps = fused_forward(params, spec, x_t, ctx)
+    y = cell_targets(params, target_params, spec, ctx_t, batch, gamma, double_q)  # [B, L]
+    return fused_backward(qs, vjps, a_tm1, y, loss_kind)
+
+
+def fused_forward(params, spec: NetSpec, x_t, ctx: Context):
+    """The stack over ``x_t [B, D]`` in context ``ctx``, each cell's forward ``jax.vjp``'d
+    at its own widths: (h_t as a constant ``Context [B, L, W_max]``, per-cell Q
+    ``[B, A]``, per-cell vjp functions) for :func:`fused_backward`."""
     below, hs, qs, vjps = x_t, [], [], []
     for l, (w, p_l) in enumerate(zip(spec.widths, cells_of(params, spec), strict=True)):
         u_l = jax.vmap(partial(cell_input, spec, l))(x_t, below, ctx.h)  # [B, D_in(l)], constants
@@ -186,15 +195,19 @@ def fused_grads(
         qs.append(q_l)
         vjps.append(vjp_l)
         below = h_l
-    ctx_t = Context(h=jax.lax.stop_gradient(jnp.stack(hs, axis=1)))  # [B, L, W_max]
-    y = cell_targets(params, target_params, spec, ctx_t, batch, gamma, double_q)  # [B, L]
+    return Context(h=jax.lax.stop_gradient(jnp.stack(hs, axis=1))), qs, vjps  # h: [B, L, W_max]
+
+
+def fused_backward(qs, vjps, a_tm1, y, loss_kind: str):
+    """Per-cell unpadded gradients, loss [L], q_mean [L] of :func:`fused_forward`'s
+    cells towards targets ``y [B, L]``."""
 
     def loss_of_q(q_tm1, y_l):
         td = jax.vmap(losses.td_error)(q_tm1, a_tm1, y_l)
         return jnp.mean(losses.td_loss(td, loss_kind))
 
     grads, loss, q_mean = [], [], []
-    for l in range(spec.num_cells):
+    for l in range(len(qs)):
         loss_l, dq_l = jax.value_and_grad(loss_of_q)(qs[l], y[:, l])
         grads.append(vjps[l](dq_l)[0])
         loss.append(loss_l)
@@ -210,6 +223,28 @@ def prepare(params, target_params, spec: NetSpec, batch: Transition, gamma: floa
     ctx_t = Context(h=jax.lax.stop_gradient(out_t.h))
     y = cell_targets(params, target_params, spec, ctx_t, batch, gamma, double_q)
     return jax.lax.stop_gradient(out_t.u), batch.action[:, -1], y
+
+
+def fit_inputs(params, spec: NetSpec, obs, ctx: Context):
+    """Every cell's input ``u [B, L, D_in_max]`` (a constant) for given targets
+    (learner=pqn): the stack run with the *current* ``params`` over ``obs [B, D]``
+    in the context ``ctx`` (``h [B, L, W_max]``) the sample was acted in, kept as
+    it was. So h_t^{l-1} (from below) is fresh, h_{t-1} (from above and the own
+    past) is the acting-time one."""
+    out = jax.vmap(network_step, in_axes=(None, None, 0, 0))(params, spec, ctx, obs.astype(jnp.float32))
+    return jax.lax.stop_gradient(out.u)
+
+
+def network_losses_fixed_targets(params, spec: NetSpec, obs, ctx: Context, a, y, loss_kind: str):
+    """Every cell's loss ``[L]`` towards given targets ``y [B, L]``, straight through
+    the network (the reference for :func:`make_lf_agent`'s ``fit`` in tests)."""
+    out = jax.vmap(network_step, in_axes=(None, None, 0, 0))(params, spec, ctx, obs.astype(jnp.float32))
+
+    def one(q_l, y_l):
+        td = jax.vmap(losses.td_error)(q_l, a, y_l)
+        return jnp.mean(losses.td_loss(td, loss_kind))
+
+    return jax.vmap(one, in_axes=(1, 1))(out.q, y)
 
 
 def network_losses(
@@ -258,9 +293,12 @@ def make_lf_agent(cfg, obs_dim: int, num_actions: int) -> Agent:
         lr, gamma = (cfg.lr, cfg.gamma) if hyper is None else (hyper.lr, hyper.gamma)
         u, a, y = prepare(params, target_params, spec, batch, gamma, cfg.double_q, mode)
         grads, loss, q_mean = local_grads(params, spec, u, a, y, cfg.loss)
-        direction, opt_state = jax.vmap(opt.update)(grads, opt_state, params)
-        params = apply_updates(params, direction, lr)
+        params, opt_state = apply_stacked(params, opt_state, grads, lr)
         return params, opt_state, UpdateMetrics(loss=loss, q_mean=q_mean)
+
+    def apply_stacked(params, opt_state, grads, lr):
+        direction, opt_state = jax.vmap(opt.update)(grads, opt_state, params)
+        return apply_updates(params, direction, lr), opt_state
 
     def cell_grads(params, target_params, batch, gamma):
         if cfg.layer_update == "fused":
@@ -273,12 +311,34 @@ def make_lf_agent(cfg, obs_dim: int, num_actions: int) -> Agent:
     def update_cells(params, target_params, opt_state, batch: Transition, hyper=None):
         lr, gamma = (cfg.lr, cfg.gamma) if hyper is None else (hyper.lr, hyper.gamma)
         grads, loss, q_mean = cell_grads(params, target_params, batch, gamma)
+        params, opt_state = apply_cells(params, opt_state, grads, lr)
+        return params, opt_state, UpdateMetrics(loss=loss, q_mean=q_mean)
+
+    def apply_cells(params, opt_state, grads, lr):
         new_params, new_state = [], []
         for g_l, s_l, p_l in zip(grads, opt_state, params, strict=True):
             d_l, s_l = opt.update(g_l, s_l, p_l)
             new_params.append(apply_updates(p_l, d_l, lr))
             new_state.append(s_l)
-        return tuple(new_params), tuple(new_state), UpdateMetrics(loss=loss, q_mean=q_mean)
+        return tuple(new_params), tuple(new_state)
+
+    # learner=pqn: the same local losses and optimiser steps towards given targets
+    # (Agent.fit); the cells' inputs from fit_inputs (fused: from fused_forward, the
+    # same numbers with one forward of the stack fewer).
+    def fit(params, opt_state, obs, ctx: Context, a, y, hyper=None):
+        lr = cfg.lr if hyper is None else hyper.lr
+        if layout == "stacked":
+            grads, loss, q_mean = local_grads(params, spec, fit_inputs(params, spec, obs, ctx), a, y, cfg.loss)
+            params, opt_state = apply_stacked(params, opt_state, grads, lr)
+        else:
+            if cfg.layer_update == "fused":
+                _, qs, vjps = fused_forward(params, spec, obs.astype(jnp.float32), ctx)
+                grads, loss, q_mean = fused_backward(qs, vjps, a, y, cfg.loss)
+            else:
+                u = fit_inputs(params, spec, obs, ctx)
+                grads, loss, q_mean = local_grads_unpadded(params, spec, u, a, y, cfg.loss)
+            params, opt_state = apply_cells(params, opt_state, grads, lr)
+        return params, opt_state, UpdateMetrics(loss=loss, q_mean=q_mean)
 
     stacked = layout == "stacked"
     return Agent(
@@ -293,4 +353,5 @@ def make_lf_agent(cfg, obs_dim: int, num_actions: int) -> Agent:
         context_shape=(spec.num_cells, spec.w_max) if mode == "stored" else None,
         seq_len=1 if mode == "stored" else cfg.context_len + 1,
         num_params=num_params(spec),
+        fit=fit,
     )

@@ -1,0 +1,114 @@
+"""``learner=pqn``: replay-free Q(lambda) on many parallel envs (PQN, Gallici et al. 2024),
+with every cell learning from its own targets.
+
+One iteration of the learner (the trainer's ``train_chunk`` runs
+``blocks_per_chunk`` of them, :func:`lfjax.trainer.make_trainer`):
+
+1. **rollout**: ``num_envs`` envs step ``rollout_steps`` (T) steps in a
+   ``lax.scan``, acting epsilon-greedy on the acting head's Q (the trainer's
+   shared env step, the replay learner's own); the context h_{t-1} is carried
+   and reset to zeros at every episode start;
+2. **targets**, once per rollout, with the rollout's parameters: one batched
+   forward over the T x E next states (the final observation where an episode
+   ended, seen in the acting-time context h_t) gives every cell's Q-values;
+   :func:`cell_lambda_targets` runs Peng's Q(lambda) backward over the rollout
+   **per cell from that cell's own Q-values** (cell l bootstraps on
+   max_a Q^l(s_{t+1}); no target network); a terminal step does not bootstrap,
+   a truncated one does, and no return runs across an episode end;
+3. **epochs**: ``num_epochs`` passes, each over a fresh permutation of the
+   T x E samples cut into ``num_minibatches`` minibatches; each minibatch is
+   one ``Agent.fit`` step of all cells in parallel (the same per-cell local
+   losses, optimiser steps and layer_update modes as the replay learner).
+
+What a cell sees in the epochs (tested, ``tests/test_pqn.py``):
+
+- its targets: fixed for the iteration (from step 2);
+- the context h_{t-1} (cell l+1's activations at t-1 for the forward
+  connection, its own with ``recurrent``): **kept from the rollout**, the
+  activations the action was taken with, not recomputed;
+- h_t^{l-1}, the input from the cell below: **recomputed with the current
+  parameters** at every minibatch (the stack's forward over s_t), as the
+  replay learner's ``context=stored`` does.
+
+Nothing here crosses cells: the inputs are constants (``stop_gradient``) and
+each cell's loss is a function of its own parameters only.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import chex
+import jax
+import jax.numpy as jnp
+
+from lfjax import losses
+
+
+class Samples(NamedTuple):
+    """What the epochs train on, leaves ``[N, ...]`` (N = T x E) or ``[T, E, ...]``."""
+
+    obs: jax.Array  # x_t
+    context: Any  # h_{t-1} the action was taken in (the agent's context pytree)
+    action: jax.Array  # a_t
+    y: jax.Array  # [.., C] every cell's Q(lambda) target
+
+
+def cell_lambda_targets(r_t, terminated_t, truncated_t, q_t, gamma, lambda_) -> jax.Array:
+    """Every cell's Q(lambda) targets ``[T, E, C]`` over a rollout.
+
+    ``r_t, terminated_t, truncated_t [T, E]``: what step t gave; ``q_t
+    [T, E, C, A]``: every cell's Q-values of the state after step t (its final
+    observation where the episode ended). Cell c's targets use only
+    ``q_t[:, :, c]`` (:func:`lfjax.losses.q_lambda_returns` per env and cell).
+    """
+    chex.assert_rank([r_t, terminated_t, truncated_t, q_t], [2, 2, 2, 4])
+    chex.assert_equal_shape([r_t, terminated_t, truncated_t])
+    chex.assert_equal_shape_prefix([r_t, q_t], 2)
+    discount_t = losses.discount(gamma, terminated_t)
+    end_t = terminated_t | truncated_t
+
+    def one_env_cell(r, d, q, end):  # [T], [T], [T, A], [T]
+        return losses.q_lambda_returns(r, d, q, lambda_, end)
+
+    per_cell = jax.vmap(one_env_cell, in_axes=(None, None, 1, None), out_axes=1)  # over C: [T, C]
+    per_env = jax.vmap(per_cell, in_axes=(1, 1, 1, 1), out_axes=1)  # over E: [T, E, C]
+    return jax.lax.stop_gradient(per_env(r_t, discount_t, q_t, end_t))
+
+
+def flatten(samples: Samples) -> Samples:
+    """``[T, E, ...]`` -> ``[T * E, ...]``."""
+    return jax.tree.map(lambda x: x.reshape((-1, *x.shape[2:])), samples)
+
+
+def minibatches(key: jax.Array, samples: Samples, num_minibatches: int) -> Samples:
+    """One epoch's minibatches: a permutation of the ``[N, ...]`` samples cut into
+    ``[M, N / M, ...]``."""
+    n = jax.tree.leaves(samples)[0].shape[0]
+    if n % num_minibatches:
+        raise ValueError(f"{num_minibatches} minibatches do not divide {n} samples")
+    perm = jax.random.permutation(key, n)
+    return jax.tree.map(lambda x: x[perm].reshape((num_minibatches, -1, *x.shape[1:])), samples)
+
+
+def epochs(fit, params, opt_state, samples: Samples, key, num_epochs: int, num_minibatches: int, hyper, lr_scale):
+    """``num_epochs`` x ``num_minibatches`` ``fit`` steps over ``samples [N, ...]``.
+
+    ``lr_scale(i)`` multiplies ``hyper.lr`` at update i of this call (i from 0):
+    the trainer's linear decay. Returns (params, opt_state, UpdateMetrics with
+    leaves ``[K, M, C]``).
+    """
+
+    def epoch(carry, k):
+        def step(carry, mb: Samples):
+            params, opt_state, i = carry
+            h = hyper._replace(lr=hyper.lr * lr_scale(i))
+            params, opt_state, m = fit(params, opt_state, mb.obs, mb.context, mb.action, mb.y, h)
+            return (params, opt_state, i + 1), m
+
+        return jax.lax.scan(step, carry, minibatches(k, samples, num_minibatches))
+
+    (params, opt_state, _), m = jax.lax.scan(
+        epoch, (params, opt_state, jnp.int32(0)), jax.random.split(key, num_epochs)
+    )
+    return params, opt_state, m
