@@ -23,18 +23,30 @@ GYMNAX_IDS = {v: v for v in SHORT_NAMES.values()}
 FAMILIES = ("minatar", "classic")
 
 
+GYMNASIUM_PREFIX = "gymnasium:"  # env=gymnasium:<id>: a Gymnasium env stepped on the host (lfjax.host_env)
+
+
 def resolve_env_name(name: str) -> str:
-    """Short name or gymnax id -> gymnax id; :class:`ConfigError` otherwise."""
+    """Short name or gymnax id -> gymnax id; ``gymnasium:<id>`` as given; :class:`ConfigError` otherwise."""
+    if isinstance(name, str) and name.startswith(GYMNASIUM_PREFIX):
+        if not name[len(GYMNASIUM_PREFIX) :].strip():
+            raise ConfigError(
+                f"env={name!r}: give a Gymnasium id after 'gymnasium:', e.g. env=gymnasium:LunarLander-v3"
+            )
+        return name
     if name in SHORT_NAMES:
         return SHORT_NAMES[name]
     if name in GYMNAX_IDS:
         return name
     raise ConfigError(
         f"env={name!r} is not accepted; choose one of: {', '.join(SHORT_NAMES)} "
-        f"(or a gymnax id: {', '.join(GYMNAX_IDS)})"
+        f"(or a gymnax id: {', '.join(GYMNAX_IDS)}; or gymnasium:<id>, e.g. gymnasium:LunarLander-v3)"
     )
 
 
 def env_family(name: str) -> str:
-    """``minatar`` or ``classic``: which family's preset a run gets."""
-    return "minatar" if resolve_env_name(name).endswith("-MinAtar") else "classic"
+    """``minatar`` or ``classic``: which family's preset a run gets (``gymnasium:MinAtar/...``: minatar)."""
+    gid = resolve_env_name(name)
+    if gid.startswith(GYMNASIUM_PREFIX):
+        return "minatar" if gid[len(GYMNASIUM_PREFIX) :].startswith("MinAtar/") else "classic"
+    return "minatar" if gid.endswith("-MinAtar") else "classic"

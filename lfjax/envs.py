@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 from gymnax.wrappers import FlattenObservationWrapper, StickyActionWrapper
 
-from lfjax.env_names import GYMNAX_IDS, SHORT_NAMES, resolve_env_name
+from lfjax.env_names import GYMNASIUM_PREFIX, GYMNAX_IDS, SHORT_NAMES, resolve_env_name
 
 __all__ = ["GYMNAX_IDS", "SHORT_NAMES", "EnvSpec", "make_env", "resolve_env_name", "reset", "step"]
 
@@ -40,6 +40,10 @@ class EnvSpec(NamedTuple):
 
 def make_env(name: str, sticky_prob: float = 0.1, max_episode_steps: int = 0) -> EnvSpec:
     gid = resolve_env_name(name)
+    if gid.startswith(GYMNASIUM_PREFIX):  # stepped on the host: lfjax.host_env
+        from lfjax.host_env import describe
+
+        return EnvSpec(**describe(gid, sticky_prob, max_episode_steps))
     minatar = gid.endswith("-MinAtar")
     base, params = gymnax.make(gid)
     obs_shape = tuple(base.observation_space(params).shape)
@@ -68,13 +72,17 @@ def make_env(name: str, sticky_prob: float = 0.1, max_episode_steps: int = 0) ->
 
 
 def reset(spec: EnvSpec, key: jax.Array, num_envs: int):
-    """Vectorised reset: ``obs [E, D] float32``, batched env state."""
+    """Vectorised reset: ``obs [E, D] float32``, batched env state (a handle for a host env)."""
+    if spec.params is None and hasattr(spec.env, "reset_batch"):  # gymnasium:<id>, lfjax.host_env
+        return spec.env.reset_batch(key, num_envs)
     obs, state = jax.vmap(spec.env.reset, in_axes=(0, None))(jax.random.split(key, num_envs), spec.params)
     return obs.astype(jnp.float32), state
 
 
 def step(spec: EnvSpec, key: jax.Array, state, action: jax.Array):
     """Vectorised step of ``E`` envs; returns gymnax 1.0's six-tuple."""
+    if spec.params is None and hasattr(spec.env, "step_batch"):  # gymnasium:<id>, lfjax.host_env
+        return spec.env.step_batch(state, action)
     num_envs = action.shape[0]
     obs, state, reward, terminated, truncated, info = jax.vmap(spec.env.step, in_axes=(0, 0, 0, None))(
         jax.random.split(key, num_envs), state, action, spec.params

@@ -39,6 +39,10 @@ def main(argv: list[str] | None = None) -> int:
         from lfjax.trainer import make_trainer
 
         cfg, _, params = load_params(args["out"])
+        if args.get("video", False) and cfg.env.startswith("gymnasium:"):
+            raise ConfigError(
+                f"video=true renders gymnax envs only; env={cfg.env} renders through Gymnasium's render_mode"
+            )
         episodes = args.get("episodes", cfg.eval_episodes)
         epsilon = args.get("epsilon", cfg.eval_epsilon)
         seed = args.get("seed", 12345)

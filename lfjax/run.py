@@ -18,6 +18,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from lfjax.config import Config, ConfigError, make_config, parse_overrides, run_shape
+from lfjax.env_names import GYMNASIUM_PREFIX
 from lfjax.store import (
     MetricsWriter,
     _mean,
@@ -35,6 +36,10 @@ USAGE = """usage: python -m lfjax.train [key=value ...]
   agent=lf|ad|dqn|dqn_minatar   preset=cpu|paper   total_steps=N   num_seeds=N
   seed=N   out=DIR   and every field of lfjax.config.Config (see README).
 """
+
+
+def is_gymnasium(env: str) -> bool:
+    return env.startswith(GYMNASIUM_PREFIX)
 
 
 def default_out_dir(cfg: Config) -> Path:
@@ -184,6 +189,18 @@ def process_dir(out: Path) -> Path:
     return out / f"process-{jax.process_index()}" if jax.process_count() > 1 else out
 
 
+def checkpoint_state(cfg: Config, pdir: Path, host, chunk: int) -> None:
+    """``checkpoint/state.msgpack``; for ``gymnasium:<id>`` also the host envs (``lfjax.host_env``)."""
+    if not is_gymnasium(cfg.env):
+        save_state(pdir, host, chunk)
+        return
+    from lfjax.host_env import prune_host_envs, save_host_envs
+
+    save_host_envs(pdir / "checkpoint", chunk, host.env_state)  # first: a crash after it leaves the previous pair whole
+    save_state(pdir, host, chunk)
+    prune_host_envs(pdir / "checkpoint", chunk)
+
+
 def label_columns(cfg: Config) -> list[str]:
     return (["point"] + [n for n, _ in cfg.sweep] + ["seed"]) if cfg.sweep else ["seed"]
 
@@ -241,6 +258,10 @@ def run(cfg: Config, out: Path, resume: bool = False) -> dict:
     start = 0
     if resume:
         host, start = load_state(pdir, to_host(layout, state))
+        if is_gymnasium(cfg.env):  # the host envs, as they were at that checkpoint
+            from lfjax.host_env import load_host_envs
+
+            load_host_envs(pdir / "checkpoint", cfg.env, start)
         state = from_host(layout, host)
         print(f"lfjax: resuming {out} after {start * shape.chunk_steps} env steps", flush=True)
     keep = start * len(mine) if resume else None
@@ -279,7 +300,7 @@ def run(cfg: Config, out: Path, resume: bool = False) -> dict:
             writer.write(m, labels)
             written, pending = c + 1, None
             if ck_every and (c + 1) % ck_every == 0 and c + 1 < shape.num_chunks:
-                save_state(pdir, to_host(layout, state), c + 1)
+                checkpoint_state(cfg, pdir, to_host(layout, state), c + 1)
             r = np.asarray(m.return_mean)[:n_mine]
             last_return = np.where(np.isfinite(r), r, last_return)
             bar.update(shape.chunk_steps)
@@ -302,7 +323,7 @@ def run(cfg: Config, out: Path, resume: bool = False) -> dict:
             writer.write(sharding.local(layout, pending), labels)
         writer.close()
         host = to_host(layout, state)
-        save_state(pdir, host, done)
+        checkpoint_state(cfg, pdir, host, done)
         save_params(pdir, jax.tree.map(lambda x: x[:n_mine], host.params), cfg, trainer, labels)
         print(f"lfjax: interrupted; checkpoint, metrics and parameters are in {out} (resume={out})", file=sys.stderr)
         raise
@@ -316,7 +337,7 @@ def run(cfg: Config, out: Path, resume: bool = False) -> dict:
     host = to_host(layout, state)
     save_params(pdir, jax.tree.map(lambda x: x[:n_mine], host.params), cfg, trainer, labels)
     if ck_every:
-        save_state(pdir, host, shape.num_chunks)
+        checkpoint_state(cfg, pdir, host, shape.num_chunks)
 
     t_eval = time.time()
     ev = sharding.local(layout, fns.evaluate(state.params, key_data))
