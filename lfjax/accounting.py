@@ -19,7 +19,7 @@ from lfjax.network import NetSpec
 class Accounting(NamedTuple):
     num_params: int
     forward_macs: int  # one forward pass of one sample (all cells)
-    update_macs: int  # one gradient update of one batch
+    update_macs: int  # one gradient update of one batch (learner=pqn: one minibatch)
     detail: dict
 
 
@@ -35,6 +35,13 @@ def _cell_macs(spec: NetSpec, l: int) -> tuple[int, int]:
     return w_in, head
 
 
+def _batch(cfg) -> int:
+    """Samples per update: the replay batch, or learner=pqn's minibatch."""
+    if cfg.learner == "pqn":
+        return cfg.rollout_steps * cfg.num_envs // cfg.num_minibatches
+    return cfg.batch_size
+
+
 def lf_accounting(cfg, obs_dim: int, num_actions: int) -> Accounting:
     spec = lf_agent.net_spec(cfg, obs_dim, num_actions)
     per_cell = [_cell_macs(spec, l) for l in range(spec.num_cells)]
@@ -45,10 +52,12 @@ def lf_accounting(cfg, obs_dim: int, num_actions: int) -> Accounting:
     inputs_pass = sum(a for a, _ in per_cell)
     burn = cfg.context_len * inputs_pass if cfg.context == "burn_in" else 0
     per_sample = burn + inputs_pass + fwd * (2 if cfg.double_q else 1) + 2 * fwd
+    if cfg.learner == "pqn":  # targets come from the rollout's own forward (not counted here)
+        burn, per_sample = 0, inputs_pass + 2 * fwd
     return Accounting(
         num_params=lf_agent.num_params(spec),
         forward_macs=fwd,
-        update_macs=per_sample * cfg.batch_size,
+        update_macs=per_sample * _batch(cfg),
         detail=dict(per_cell_macs=[a + b for a, b in per_cell], burn_in_macs=burn),
     )
 
@@ -73,8 +82,9 @@ def dqn_accounting(cfg, obs_dim: int, obs_shape: tuple[int, ...], num_actions: i
     fwd = sum(layers)
     # target pass (+ online pass with double Q), forward, weight gradients of
     # every layer, input gradients of every layer but the first.
-    per_sample = fwd * (2 if cfg.double_q else 1) + fwd + fwd + (fwd - layers[0])
-    return Accounting(num_params=params, forward_macs=fwd, update_macs=per_sample * cfg.batch_size, detail={})
+    target = 0 if cfg.learner == "pqn" else fwd * (2 if cfg.double_q else 1)  # pqn: targets from the rollout
+    per_sample = target + fwd + fwd + (fwd - layers[0])
+    return Accounting(num_params=params, forward_macs=fwd, update_macs=per_sample * _batch(cfg), detail={})
 
 
 def accounting(cfg, env_spec) -> Accounting:
