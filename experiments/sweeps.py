@@ -96,6 +96,8 @@ SWEEPS = {
             # the AD reference's replay ratio: batch 512 every 2 env steps (256 samples per env
             # step, 8x the cpu preset's; 8 updates per vectorised step of 16 envs), target every 1000
             "lf-ref-ratio": dict(agent="lf", layer_norm=True, batch_size=512, train_every=2, target_update_every=1000),
+            # the cpu schedule with Q = <w, h>/sqrt(W) (ref-ratio sweep: the fresh LayerNorm cell's spread of Q)
+            "lf-cpu-scaled-q": dict(agent="lf", layer_norm=True, scaled_q=True),
         },
         curve_at=(100_000, 200_000, 300_000, 400_000, 500_000, 600_000, 1_000_000),
     ),
@@ -126,6 +128,16 @@ SWEEPS = {
             "dqn": dict(agent="dqn"),  # the matched MLP (LayerNorm) at the same ratio
         },
         curve_at=(50_000, 100_000, 150_000),
+    ),
+    "breakout": Sweep(
+        "breakout",
+        "The default run's game (python -m lfjax.train env=breakout: the cpu preset, 700k steps) with and "
+        "without Q = <w, h>/sqrt(W), 2 seeds each.",
+        dict(env="breakout", agent="lf", total_steps=700_000, num_seeds=2, checkpoint_every=350_000),
+        {
+            "lf": dict(),
+            "lf-scaled-q": dict(scaled_q=True),
+        },
     ),
     "stability": Sweep(
         "stability",
@@ -195,6 +207,10 @@ SWEEPS = {
             "dqn-ratio32-t1000": dict(agent="dqn", num_envs=4, train_every=4, target_update_every=1000),
             # 32 per step, target every 4000 (the MinAtar cpu preset's period)
             "lf-ratio32-t4000": dict(agent="lf", num_envs=4, train_every=4, target_update_every=4000),
+            # the committed preset (32 per step, target every 1000) with Q = <w, h>/sqrt(W)
+            "lf-ratio32-t1000-scaled-q": dict(
+                agent="lf", num_envs=4, train_every=4, target_update_every=1000, scaled_q=True
+            ),
         },
     ),
 }
