@@ -301,6 +301,7 @@ _PQN = dict(
     layer_norm=True,
     eps_start=1.0,
     double_q=False,  # no target network: each cell bootstraps on its own max_a Q^l
+    context="stored",  # h_{t-1} is the rollout's (the replay learner's stored context)
 )
 LEARNER_OVERRIDES: dict[tuple[str, str], dict] = {
     ("pqn", "minatar"): dict(
@@ -578,6 +579,11 @@ def validate(cfg: Config) -> None:
     )
     _check(0.0 <= cfg.td_lambda <= 1.0, f"td_lambda={cfg.td_lambda}: must be in [0, 1]")
     if cfg.learner == "pqn":
+        _check(not cfg.double_q, "double_q=true needs a target network; learner=pqn has none (double_q=false)")
+        _check(
+            cfg.context == "stored",
+            "context=burn_in is the replay's; learner=pqn keeps the rollout's context (context=stored)",
+        )
         n = cfg.rollout_steps * cfg.num_envs
         _check(
             n % cfg.num_minibatches == 0,

@@ -305,10 +305,19 @@ def make_trainer(cfg: Config, env: envs.EnvSpec | None = None) -> Trainer:
         )
         return ts._replace(buffer_state=buffer.add(buffer_state, tr, t)), stats
 
+    # lr_decay=linear (both learners; PQN's): lr at update n is lr * (1 - n / updates of the run)
+    total_updates = (shape.num_chunks - shape.warmup_chunks) * shape.blocks_per_chunk * shape.updates_per_block
+
+    def lr_scale(n):
+        return jnp.maximum(0.0, 1.0 - n.astype(jnp.float32) / total_updates)
+
     def update_step(ts: TrainState, t_written):
         key, k_sample = jax.random.split(ts.key)
         batch = buffer.sample(ts.buffer_state, k_sample, t_written)
-        params, opt_state, m = agent.update(ts.params, ts.target_params, ts.opt_state, batch, ts.hyper)
+        hyper = ts.hyper
+        if cfg.lr_decay == "linear":
+            hyper = hyper._replace(lr=hyper.lr * lr_scale(ts.num_updates))
+        params, opt_state, m = agent.update(ts.params, ts.target_params, ts.opt_state, batch, hyper)
         ts = ts._replace(params=params, opt_state=opt_state, num_updates=ts.num_updates + 1, key=key)
         return ts, m
 
@@ -333,13 +342,7 @@ def make_trainer(cfg: Config, env: envs.EnvSpec | None = None) -> Trainer:
         return block
 
     # ---- learner=pqn: one rollout, its Q(lambda) targets, its epochs (lfjax.pqn) ----
-    total_updates = shape.num_chunks * shape.blocks_per_chunk * shape.updates_per_block
     q_rollout = jax.vmap(act_batch, in_axes=(None, 0, 0))  # [T, E] states
-
-    def lr_scale(n):
-        if cfg.lr_decay == "linear":  # PQN's: lr at update n is lr * (1 - n / total)
-            return jnp.maximum(0.0, 1.0 - n.astype(jnp.float32) / total_updates)
-        return jnp.float32(1.0)
 
     def pqn_block(ts: TrainState, t0):
         def one(ts, _):
@@ -361,7 +364,7 @@ def make_trainer(cfg: Config, env: envs.EnvSpec | None = None) -> Trainer:
             cfg.num_epochs,
             cfg.num_minibatches,
             ts.hyper,
-            lambda i: lr_scale(n0 + i),
+            (lambda i: lr_scale(n0 + i)) if cfg.lr_decay == "linear" else (lambda i: jnp.float32(1.0)),
         )
         ts = ts._replace(params=params, opt_state=opt_state, num_updates=n0 + shape.updates_per_block, key=key)
         stats = (jnp.sum(ret), jnp.sum(eps_done), jnp.sum(lens), jnp.max(h_norm, 0))
