@@ -104,10 +104,9 @@ SWEEPS = {
     "ref-ratio": Sweep(
         "ref-ratio",
         "What bounds the bottom cell's Q at the AD reference's replay ratio on Asterix (asterix/lf-ref-ratio: "
-        "cell 0's mean Q 10 -> 233 by 100k while the return stayed at random, cell 2 bounded): the stored "
-        "context (h_{t-1}^{l+1} kept from acting time, stale by up to the replay's age, while s_{t+1} is seen in "
-        "the online h_t), the missing gradient clipping, or the target period? Runs to 150k: the runaway shows "
-        "by 50-70k.",
+        "cell 0's mean Q 10 -> 233 by 100k while the return stayed at random, cell 2 bounded): the context "
+        "(forward connections), the scale of a fresh LayerNorm cell's Q (scaled_q), the missing gradient "
+        "clipping, or the target period? Runs to 150k: the runaway shows by 50-70k (FINDINGS s.1).",
         dict(
             env="asterix",
             agent="lf",
@@ -273,7 +272,7 @@ def _curve(out: Path, num_seeds: int, points: tuple[int, ...]) -> list[str]:
     n_chunks = max(1, round(total / chunk))
     cols = []
     for step in points:
-        upto = int(round(step / chunk))
+        upto = int(round(min(step, total) / chunk))  # a run rounded down to whole intervals ends before total
         if upto > m["episodes"].shape[1] or upto < 1:
             cols.append("-")
             continue
@@ -293,8 +292,9 @@ def sweep_section(sweep: Sweep) -> list[str]:
     lines = [f"## {sweep.name}", "", sweep.question, "", f"Base: `{_kv(sweep.base)}`", ""]
     at = " / ".join(f"{p // 1000:,}k" for p in _points(sweep))
     lines += [
-        f"| run | overrides | train return at {at} | train per seed | eval (eps 0.05) | greedy | status | wall |",
-        "|---|---|---|---|---|---|---|---|",
+        f"| run | overrides | train return at {at} | train per seed | eval (eps 0.05) | greedy | "
+        "Q of the taken actions per cell, last row | status | wall |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for run, over in sweep.runs.items():
         out = run_dir(sweep.name, run)
@@ -318,8 +318,23 @@ def sweep_section(sweep: Sweep) -> list[str]:
         curve = " / ".join(_curve(out, n, _points(sweep))) if out.is_dir() else "-"
         if status == "running or interrupted":
             status = f"at {_steps_done(out):,} steps (running, or stopped there)"
-        lines.append(f"| {run} | `{_kv(over)}` | {curve} | {tr} | {ev} | {gr} | {status} | {wall} |")
+        q = _last_q(out, n) if out.is_dir() else "-"
+        lines.append(f"| {run} | `{_kv(over)}` | {curve} | {tr} | {ev} | {gr} | {q} | {status} | {wall} |")
     return lines + [""]
+
+
+def _last_q(out: Path, num_seeds: int) -> str:
+    """Mean over seeds of each cell's mean Q of the taken actions in the last metrics row: a
+    value far above any return the run reached is an overestimate compounding."""
+    from lfjax.store import read_metrics
+
+    try:
+        m = read_metrics(out / "metrics.csv", num_seeds)
+    except (OSError, ValueError, IndexError):
+        return "-"
+    cells = sorted(k for k in m if k.startswith("q_mean_cell"))
+    vals = [np.nanmean(m[k][:, -1]) for k in cells]
+    return " / ".join(f"{v:.2f}" for v in vals) if vals and np.isfinite(vals).any() else "-"
 
 
 def _steps_done(out: Path) -> int:
