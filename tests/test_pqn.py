@@ -278,6 +278,11 @@ def test_config():
         make_config(learner="sgd")
     with pytest.raises(ConfigError, match="num_minibatches=3 must divide"):
         make_config(env="breakout", learner="pqn", num_minibatches=3)
+    # what needs a replay or a target network is refused, not ignored
+    with pytest.raises(ConfigError, match="double_q=true needs a target network; learner=pqn has none"):
+        make_config(env="breakout", learner="pqn", double_q=True)
+    with pytest.raises(ConfigError, match="learner=pqn keeps the rollout's context"):
+        make_config(env="breakout", learner="pqn", context="burn_in")
 
 
 def test_cli_smoke(tmp_path, capsys):
