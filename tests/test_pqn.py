@@ -103,9 +103,9 @@ def fit_setup(agent="lf", layer_update="vmap", b=8, obs_dim=5, num_actions=3):
 init_net = jax.jit(init_network, static_argnums=(1, 2))
 
 
-@pytest.mark.parametrize("agent", ["lf", "ad"])
-def test_no_gradient_crosses_cells(agent):
-    cfg, spec, obs, ctx, a, y = fit_setup(agent)
+def test_no_gradient_crosses_cells():
+    # LF's cell (AD's cells are local under the same stack: tests/test_local_updates.py)
+    cfg, spec, obs, ctx, a, y = fit_setup("lf")
     params = init_net(jax.random.key(0), spec, "stacked")
 
     def cell_losses(p):
