@@ -98,6 +98,10 @@ SWEEPS = {
             "lf-ref-ratio": dict(agent="lf", layer_norm=True, batch_size=512, train_every=2, target_update_every=1000),
             # the cpu schedule with Q = <w, h>/sqrt(W) (ref-ratio sweep: the fresh LayerNorm cell's spread of Q)
             "lf-cpu-scaled-q": dict(agent="lf", layer_norm=True, scaled_q=True),
+            # and dqn_minatar's update count (lf-cpu-layernorm-updates with scaled_q)
+            "lf-updates-scaled-q": dict(
+                agent="lf", layer_norm=True, scaled_q=True, batch_size=32, train_every=1, target_update_every=1000
+            ),
         },
         curve_at=(100_000, 200_000, 300_000, 400_000, 500_000, 600_000, 1_000_000),
     ),
