@@ -122,7 +122,7 @@ def test_checkpointed_host_envs_resume_exactly(tmp_path):
     t = make_trainer(cfg)
     fns = seed_batched(t)
     ts = fns.init(seed_keys(0, 2))
-    ts, _ = fns.warmup_chunk(ts, 0)
+    ts, _ = fns.train_chunk(ts, 0)  # (not the warm-up chunk: one compilation fewer; the update samples what is there)
     host = jax.device_get(ts._replace(key=jax.random.key_data(ts.key)))
     host_env.save_host_envs(tmp_path, 1, host.env_state)
 
