@@ -195,7 +195,13 @@ PRESET_OVERRIDES: dict[tuple[str, str], dict] = {
     # at 630k); with forward connections off, or LayerNorm on, it never did
     # (experiments/FINDINGS.md section 2, `python -m experiments.sweeps stability`).
     # A departure from the seed's cell: AD's normalisation. preset=paper keeps the seed's.
-    ("lf", "cpu"): dict(_CPU_LF, layer_norm=True),
+    # And Q = <w, h>/sqrt(W) (scaled_q): with LayerNorm a fresh cell's Q spreads across
+    # actions by ~0.5 sqrt(W), which the target's max turns into an overestimate that the
+    # bootstrap compounds (Asterix at the reference's replay ratio: cell 0's mean Q 233 by
+    # 100k unscaled, 4.3 at 150k scaled). Breakout, this preset, 2 seeds: training return
+    # 23.0 against 16.0 unscaled, greedy 28.9 against 21.2 (FINDINGS s.1 and s.5;
+    # `python -m experiments.sweeps breakout`). Also a departure from the seed's cell.
+    ("lf", "cpu"): dict(_CPU_LF, layer_norm=True, scaled_q=True),
     # AD's attention reads the whole cell input through 8 heads: ~5x the MACs of
     # an LF cell of the same width, so the cpu preset narrows it and trains half as often.
     # Cell by cell, not fused: for AD the fused update measured slower (update at
@@ -275,7 +281,10 @@ _CLASSIC = dict(
     layer_update="fused",
 )
 _CPU_CLASSIC: dict[str, dict] = {
-    "lf": dict(_CLASSIC, layer_norm=True),
+    # Unscaled Q here: CartPole's values reach ~100, which a scaled cell (|Q| ~ sqrt(W) at
+    # unit LayerNorm scale) must grow its scale for; 2 seeds, 200k: training return 202.9
+    # scaled against 212.2 unscaled, lower at 50k-150k (`experiments.sweeps classic-preset`).
+    "lf": dict(_CLASSIC, layer_norm=True, scaled_q=False),
     # AD keeps its own cell (LayerNorm on) and, as on MinAtar, narrower cells
     "ad": dict(_CLASSIC, layers=(64, 48, 48), layer_update="loop"),
     "dqn": dict(_CLASSIC),
