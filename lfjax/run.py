@@ -8,6 +8,7 @@ the same as those of the pure ``make_train(cfg)(key)``.
 
 from __future__ import annotations
 
+import contextlib
 import datetime
 import json
 import sys
@@ -292,8 +293,10 @@ def run(cfg: Config, out: Path, resume: bool = False) -> dict:
     pending = None  # metrics of the chunk `state` has just finished, not yet written
     try:
         for c in range(start, shape.num_chunks):
-            # `state` is donated: from this call on only its result exists
-            state, pending = (fns.warmup_chunk if c < shape.warmup_chunks else fns.train_chunk)(state, c)
+            # `state` is donated: from this call on only its result exists, so an
+            # interrupt is held until the call has returned it (then raised here)
+            with interrupts_held():
+                state, pending = (fns.warmup_chunk if c < shape.warmup_chunks else fns.train_chunk)(state, c)
             m = sharding.local(layout, pending)
             if c >= shape.warmup_chunks:
                 check_finite(m, sharding.local(layout, state.params), (c + 1) * shape.chunk_steps, labels)
@@ -438,6 +441,34 @@ def resume_config(overrides: dict) -> tuple[Config, Path]:
     saved = json.loads(path.read_text())
     saved.update({k: v for k, v in overrides.items() if k == "progress"}, resume=str(out), out=str(out))
     return make_config(saved), out
+
+
+@contextlib.contextmanager
+def interrupts_held():
+    """Hold SIGINT and SIGTERM inside the block and raise KeyboardInterrupt after it.
+
+    A chunk's call donates the state it is given; a KeyboardInterrupt inside the
+    call (while it compiles or dispatches) would leave neither the old state nor
+    the new one to checkpoint. Held, the signal lands when the new state exists.
+    """
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    got = []
+    held = (signal.SIGINT, signal.SIGTERM)
+    before = {s: signal.getsignal(s) for s in held}
+    for s in held:
+        signal.signal(s, lambda signum, frame: got.append(signum))
+    try:
+        yield
+    finally:
+        for s, h in before.items():
+            signal.signal(s, h)
+    if any(before[s] is not signal.SIG_IGN for s in got):
+        raise KeyboardInterrupt
 
 
 def graceful_stop_signals() -> None:

@@ -90,6 +90,22 @@ def test_sigint_writes_a_checkpoint_and_resumes(reference, tmp_path):
     assert rows(out) == rows(reference)
 
 
+def test_an_interrupt_inside_a_chunk_call_is_held_until_it_returns():
+    """The chunk call donates its state: Ctrl-C inside it lands after it, when the
+    new state exists to be checkpointed (the test above, made independent of timing)."""
+    from lfjax.run import interrupts_held
+
+    handlers = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
+    reached = []
+    with pytest.raises(KeyboardInterrupt):
+        with interrupts_held():
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.05)  # long enough for the handler to have run
+            reached.append("end of the block")
+    assert reached == ["end of the block"]
+    assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)) == handlers  # restored
+
+
 def test_divergence_stops_with_seed_and_step(tmp_path):
     out = tmp_path / "run"
     res = run_cli(*RUN, f"out={out}", "lr=1e30", "total_steps=4000")
