@@ -26,9 +26,13 @@ FAMILIES = ("minatar", "classic")
 GYMNASIUM_PREFIX = "gymnasium:"  # env=gymnasium:<id>: a Gymnasium env stepped on the host (lfjax.host_env)
 
 
+def is_gymnasium(name: str) -> bool:
+    return isinstance(name, str) and name.startswith(GYMNASIUM_PREFIX)
+
+
 def resolve_env_name(name: str) -> str:
     """Short name or gymnax id -> gymnax id; ``gymnasium:<id>`` as given; :class:`ConfigError` otherwise."""
-    if isinstance(name, str) and name.startswith(GYMNASIUM_PREFIX):
+    if is_gymnasium(name):
         if not name[len(GYMNASIUM_PREFIX) :].strip():
             raise ConfigError(
                 f"env={name!r}: give a Gymnasium id after 'gymnasium:', e.g. env=gymnasium:LunarLander-v3"

@@ -44,19 +44,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from lfjax.env_names import GYMNASIUM_PREFIX
 from lfjax.errors import ConfigError
 
-PREFIX = "gymnasium:"
 INSTALL_HINT = 'pip install -e ".[gymnasium]"'
-
-
-def is_gymnasium(name: str) -> bool:
-    return isinstance(name, str) and name.startswith(PREFIX)
 
 
 def gym_id(name: str) -> str:
     """``gymnasium:LunarLander-v3`` -> ``LunarLander-v3``; :class:`ConfigError` if empty."""
-    gid = name[len(PREFIX) :].strip()
+    gid = name[len(GYMNASIUM_PREFIX) :].strip()
     if not gid:
         raise ConfigError(f"env={name!r}: give a Gymnasium id after 'gymnasium:', e.g. env=gymnasium:LunarLander-v3")
     return gid

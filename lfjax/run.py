@@ -19,7 +19,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from lfjax.config import Config, ConfigError, make_config, parse_overrides, run_shape
-from lfjax.env_names import GYMNASIUM_PREFIX
+from lfjax.env_names import is_gymnasium
 from lfjax.store import (
     MetricsWriter,
     _mean,
@@ -37,10 +37,6 @@ USAGE = """usage: python -m lfjax.train [key=value ...]
   agent=lf|ad|dqn|dqn_minatar   preset=cpu|paper   total_steps=N   num_seeds=N
   seed=N   out=DIR   and every field of lfjax.config.Config (see README).
 """
-
-
-def is_gymnasium(env: str) -> bool:
-    return env.startswith(GYMNASIUM_PREFIX)
 
 
 def default_out_dir(cfg: Config) -> Path:
