@@ -36,21 +36,27 @@ def mean_se(x) -> tuple[float, float]:
     return float(np.mean(a)), se
 
 
-def iqm(x) -> float:
+def iqm(x, axis=None):
     """Interquartile mean of ``[n]``: the mean after cutting ``floor(n/4)`` scores off
-    each end (scipy's ``trim_mean(x, 0.25)``, as rliable); the plain mean for n < 4."""
-    return float(stats.trim_mean(_scores(x), 0.25))
+    each end (scipy's ``trim_mean(x, 0.25)``, as rliable); the plain mean for n < 4.
+    With ``axis``, of every slice along it at once (the bootstrap's resamples)."""
+    if axis is None:
+        return float(stats.trim_mean(_scores(x), 0.25))
+    return stats.trim_mean(x, 0.25, axis=axis)
 
 
 def bootstrap_ci(x, statistic=iqm, confidence: float = 0.95, n_resamples: int = 2000, seed: int = 0):
-    """Percentile-bootstrap interval of ``statistic`` over seeds resampled with replacement."""
+    """Percentile-bootstrap interval of ``statistic`` over seeds resampled with replacement.
+
+    ``statistic(s, axis=...)`` reduces along ``axis``, as numpy's do: one call for all
+    resamples (a Python call per resample made the report take most of a minute)."""
     a = _scores(x)
     if a.size < 2 or np.all(a == a[0]):
         v = statistic(a)
         return v, v
     res = stats.bootstrap(
         (a,),
-        lambda s, axis: np.apply_along_axis(statistic, axis, s),
+        lambda s, axis: statistic(s, axis=axis),
         n_resamples=n_resamples,
         confidence_level=confidence,
         method="percentile",
