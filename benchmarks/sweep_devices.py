@@ -46,36 +46,26 @@ def config(quick: bool, devices: int):
 def measure(quick: bool, devices: int, chunks: int) -> dict:
     import jax
 
-    from lfjax import sharding
-    from lfjax.hyper import run_grid
-    from lfjax.run import run_inputs, sharded_fns
-    from lfjax.train import make_trainer
+    from lfjax import driver
 
     cfg = config(quick, devices)
-    t = make_trainer(cfg)
-    grid = run_grid(cfg)
-    layout = sharding.make_layout(grid.num_runs, cfg.devices)
-    fns = sharded_fns(t, layout)
-    kd, hyper = run_inputs(cfg, grid, layout)
-    state = fns.init(kd, hyper)
-    for c in range(t.shape.warmup_chunks):
-        state, _ = fns.warmup_chunk(state, c)
-    c0 = t.shape.warmup_chunks
+    s = driver.setup(cfg)
+    carry = driver.warm_up(s, driver.initial(s))
     t0 = time.perf_counter()
-    state, m = fns.train_chunk(state, c0)
+    carry, m = driver.step(s, carry)
     jax.block_until_ready(m)
     compile_s = time.perf_counter() - t0
     times = []
-    for i in range(chunks):
+    for _ in range(chunks):
         t0 = time.perf_counter()
-        state, m = fns.train_chunk(state, c0 + 1 + i)
+        carry, m = driver.step(s, carry)
         jax.block_until_ready(m)
         times.append(time.perf_counter() - t0)
     med = sorted(times)[len(times) // 2]
     return dict(
         devices=devices,
-        runs=grid.num_runs,
-        env_steps_per_s=t.shape.chunk_steps * grid.num_runs / med,
+        runs=s.grid.num_runs,
+        env_steps_per_s=s.trainer.shape.chunk_steps * s.grid.num_runs / med,
         chunk_s_median=med,
         chunk_s_min=min(times),
         first_chunk_s_incl_compile=compile_s,

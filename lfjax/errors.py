@@ -3,3 +3,7 @@
 
 class ConfigError(ValueError):
     """A bad setting. The message is one line, meant to be shown as is."""
+
+
+class Diverged(RuntimeError):
+    """A NaN or inf in a loss or parameter; the message names seeds, cells and step."""

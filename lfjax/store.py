@@ -6,8 +6,9 @@
 - ``metrics.csv``: one row per (run, chunk);
 - the per-grid-point summary of a sweep.
 
-The CLI (:mod:`lfjax.run`), policy loading (:mod:`lfjax.policy`) and
-:mod:`lfjax.merge` all read and write through here; it imports none of them.
+The chunk driver (:mod:`lfjax.driver`), the CLI (:mod:`lfjax.run`), policy
+loading (:mod:`lfjax.policy`) and :mod:`lfjax.merge` all read and write
+through here; it imports none of them.
 """
 
 from __future__ import annotations
@@ -86,7 +87,7 @@ def save_params(out: Path, params, cfg: Config, trainer, labels: list[dict]) -> 
 def save_state(out: Path, host, chunk: int) -> None:
     """The whole training state after ``chunk`` chunks, in one atomic file.
 
-    ``host``: this process's rows as numpy, key as key data (:func:`lfjax.run.to_host`).
+    ``host``: this process's rows as numpy, key as key data (:func:`lfjax.driver.to_host`).
     The chunk count is inside the payload, so a crash between two writes can
     never pair a state with the wrong position.
     """

@@ -15,9 +15,10 @@ The update schedule is part of the loop structure rather than a traced
 ``lax.cond``: under ``vmap`` over seeds a ``cond`` would run both branches.
 
 ``train(key)`` runs the whole thing as one ``lax.scan`` per phase, pure, so
-``jax.jit(jax.vmap(train))(keys)`` is a seed sweep. The CLI drives the same
-chunk functions one chunk per call, which gives progress, metrics written as
-they come and checkpoints, with the same result as ``train`` for the same key.
+``jax.jit(jax.vmap(train))(keys)`` is a seed sweep. :mod:`lfjax.driver` drives
+the same chunk functions one chunk per call (for the CLI and the benchmarks),
+which gives progress, metrics written as they come and checkpoints, with the
+same result as ``train`` for the same key.
 
 ``lfjax.train`` re-exports this module and is the ``python -m lfjax.train``
 entry; the trainer itself imports nothing of the CLI.
@@ -488,7 +489,8 @@ class SeedBatched(NamedTuple):
 
 
 def seed_batched(t: Trainer) -> SeedBatched:
-    """What a driver (the benchmarks, a notebook) calls chunk by chunk.
+    """What a notebook or a test calls chunk by chunk, on one device (the CLI and
+    the benchmarks go through :mod:`lfjax.driver`, sharded over devices).
 
     The chunks consume (donate) the state they are given, so the replay is
     not copied per call: use the state they return, not the one passed in.

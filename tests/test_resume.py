@@ -93,7 +93,7 @@ def test_sigint_writes_a_checkpoint_and_resumes(reference, tmp_path):
 def test_an_interrupt_inside_a_chunk_call_is_held_until_it_returns():
     """The chunk call donates its state: Ctrl-C inside it lands after it, when the
     new state exists to be checkpointed (the test above, made independent of timing)."""
-    from lfjax.run import interrupts_held
+    from lfjax.driver import interrupts_held
 
     handlers = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
     reached = []
@@ -162,14 +162,15 @@ def test_interrupt_around_a_donated_chunk_loses_nothing_past_a_checkpoint(refere
     new state. Interrupted inside the call, after the state was consumed: the
     last periodic checkpoint stays as it was. Either way resume gives the
     uninterrupted run."""
+    from lfjax import driver
     from lfjax import run as lfrun
     from lfjax.config import make_config, parse_overrides
 
-    real = lfrun.sharded_fns
+    real = driver.sharded_fns
     calls = {"n": 0}
 
-    def fns_that_stop(trainer, layout):
-        fns = real(trainer, layout)
+    def fns_that_stop(trainer, layout, donate=True):
+        fns = real(trainer, layout, donate)
 
         def train_chunk(state, c):
             out = fns.train_chunk(state, c)  # the state is consumed here
@@ -187,14 +188,14 @@ def test_interrupt_around_a_donated_chunk_loses_nothing_past_a_checkpoint(refere
         return fns._replace(train_chunk=train_chunk)
 
     real_write = lfrun.MetricsWriter.write
-    monkeypatch.setattr(lfrun, "sharded_fns", fns_that_stop)
+    monkeypatch.setattr(driver, "sharded_fns", fns_that_stop)
     monkeypatch.setattr(lfrun.MetricsWriter, "write", real_write)
     out = tmp_path / "run"
     cfg = make_config(parse_overrides([*RUN, f"out={out}", "checkpoint_every=4000"]))
     with pytest.raises(KeyboardInterrupt):
         lfrun.run(cfg, out)
     monkeypatch.setattr(lfrun.MetricsWriter, "write", real_write)
-    monkeypatch.setattr(lfrun, "sharded_fns", real)
+    monkeypatch.setattr(driver, "sharded_fns", real)
     from flax import serialization
 
     # 1 warm-up chunk, then the 9th train chunk: done (after_chunk) or lost (mid_dispatch)

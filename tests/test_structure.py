@@ -70,8 +70,8 @@ def find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
 def test_graph_sees_function_level_imports():
     graph = import_graph()
     assert "lfjax.train" in graph and "lfjax.run" in graph
-    # lfjax.run imports the trainer only inside functions
-    assert "lfjax.trainer" in graph["lfjax.run"]
+    # lfjax.store imports the trainer only inside a function (train_returns)
+    assert "lfjax.trainer" in graph["lfjax.store"]
     assert find_cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": set()}) == ["a", "b", "c", "a"]
 
 
@@ -85,6 +85,18 @@ def test_io_and_trainer_stay_below_the_cli():
     cli = {"lfjax.run", "lfjax.train", "lfjax.merge", "lfjax.policy", "lfjax.evaluate"}
     assert not graph["lfjax.store"] & cli, graph["lfjax.store"]
     assert not graph["lfjax.trainer"] & (cli | {"lfjax.store"}), graph["lfjax.trainer"]
+
+
+def test_one_driver_below_the_cli():
+    """The chunk driver sits between the trainer and the CLI: it imports no CLI
+    module, nothing it imports imports it, and the CLI drives chunks only through it."""
+    graph = import_graph()
+    cli = {"lfjax.run", "lfjax.train", "lfjax.merge", "lfjax.policy", "lfjax.evaluate"}
+    assert "lfjax.trainer" in graph["lfjax.driver"] and "lfjax.driver" in graph["lfjax.run"]
+    assert not graph["lfjax.driver"] & cli, graph["lfjax.driver"]
+    for low in ("lfjax.trainer", "lfjax.store", "lfjax.sharding", "lfjax.host_env"):
+        assert "lfjax.driver" not in graph[low], low
+    assert "lfjax.trainer" not in graph["lfjax.run"]  # the CLI reaches the trainer through the driver
 
 
 # Import names whose distribution is named otherwise, for packages not installed here.
