@@ -26,13 +26,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from benchmarks import anchors
-from lfjax import envs
+from lfjax import driver, envs
 from lfjax.accounting import accounting
 from lfjax.agents import lf as lf_mod
 from lfjax.agents import make_agent
 from lfjax.config import make_config
 from lfjax.replay import Transition
-from lfjax.train import make_trainer, seed_batched, seed_keys, split_run_key
 
 
 def timeit(fn, *args, repeats=5, inner=1):
@@ -176,38 +175,23 @@ def bench_vmap_vs_loop(layers, spec, repeats, batch=256):
     return res
 
 
-def _seed_batched_run(cfg, donate=True):
-    """(trainer, its seed-batched chunk functions, the initial state of ``cfg.num_seeds`` seeds)."""
-    t = make_trainer(cfg)
-    fns = seed_batched(t)
-    if not donate:
-        fns = fns._replace(
-            warmup_chunk=jax.jit(jax.vmap(t.warmup_chunk, in_axes=(0, None))),
-            train_chunk=jax.jit(jax.vmap(t.train_chunk, in_axes=(0, None))),
-        )
-    k_init, _ = jax.vmap(split_run_key)(seed_keys(cfg.seed, cfg.num_seeds))
-    return t, fns, fns.init(k_init)
-
-
 def train_timer(cfg, donate=True):
-    """A compiled, warmed-up run: ``(row, time_chunk)``, where ``time_chunk()`` runs the
-    next train chunk and returns its env steps per second (all seeds)."""
-    t, fns, state = _seed_batched_run(cfg, donate)
-    warm, train = fns.warmup_chunk, fns.train_chunk
-    for c in range(t.shape.warmup_chunks):
-        state, _ = warm(state, c)
+    """A compiled, warmed-up run, driven as the CLI drives it (:mod:`lfjax.driver`):
+    ``(row, time_chunk)``, where ``time_chunk()`` runs the next train chunk and
+    returns its env steps per second (all runs)."""
+    s = driver.setup(cfg, donate=donate)
+    carry = driver.warm_up(s, driver.initial(s))
     t0 = time.perf_counter()
-    state, m = train(state, t.shape.warmup_chunks)
+    carry, m = driver.step(s, carry)
     jax.block_until_ready(m)
     compile_s = time.perf_counter() - t0
-    box = dict(state=state, chunk=t.shape.warmup_chunks + 1)
+    box = dict(carry=carry)
 
     def time_chunk() -> float:
         t0 = time.perf_counter()
-        box["state"], m = train(box["state"], box["chunk"])
+        box["carry"], m = driver.step(s, box["carry"])
         jax.block_until_ready(m)
-        box["chunk"] += 1
-        return t.shape.chunk_steps * cfg.num_seeds / (time.perf_counter() - t0)
+        return s.trainer.shape.chunk_steps * s.grid.num_runs / (time.perf_counter() - t0)
 
     row = dict(
         env=cfg.env,
@@ -254,14 +238,15 @@ def bench_train_rounds(cfgs, rounds=3, between=None):
 
 def bench_acting(cfg, chunks=2):
     """Env steps per second of the warm-up chunks (acting and replay writes, no updates)."""
-    t, fns, state = _seed_batched_run(cfg)
-    state, m = fns.warmup_chunk(state, 0)
+    s = driver.setup(cfg)
+    assert 1 + chunks <= s.trainer.shape.warmup_chunks, "every chunk timed must be a warm-up chunk"
+    carry, m = driver.step(s, driver.initial(s))  # chunk 0: compiles
     jax.block_until_ready(m)
     t0 = time.perf_counter()
-    for c in range(chunks):
-        state, m = fns.warmup_chunk(state, 1 + c)
+    for _ in range(chunks):
+        carry, m = driver.step(s, carry)
     jax.block_until_ready(m)
-    return chunks * t.shape.chunk_steps * cfg.num_seeds / (time.perf_counter() - t0)
+    return chunks * s.trainer.shape.chunk_steps * s.grid.num_runs / (time.perf_counter() - t0)
 
 
 def bench_env_alone(name, num_envs=16, steps=2000):
