@@ -99,9 +99,9 @@ def test_bad_arguments_are_one_line_errors(capsys):
 # ---------------------------------------------------------------------------
 
 SUBSETS = {  # slices of the experiments (CI time; every env and agent has its own smoke test elsewhere)
-    "classic": ["games=cartpole"],
+    "classic": ["games=cartpole", "agents=lf,dqn"],
     "minatar": ["games=breakout", "agents=lf,dqn_minatar"],
-    "ablations": ["games=asterix", "agents=lf-nofwd,ad-single"],
+    "ablations": ["games=asterix", "agents=ad-single"],
 }
 
 
@@ -141,8 +141,8 @@ def test_tiny_experiment_writes_csvs_figure_and_table(tiny_root, name):
 
 def test_finished_runs_are_skipped(tiny_root, capsys):
     before = {p: p.stat().st_mtime_ns for p in tiny_root.glob("runs/tiny/*/summary.json")}
-    assert exprun.main(["classic", "budget=tiny", f"root={tiny_root}", "progress=false", "games=cartpole"]) == 0
-    assert capsys.readouterr().out.count("done, skipped") == 3
+    assert exprun.main(["classic", "budget=tiny", f"root={tiny_root}", "progress=false", *SUBSETS["classic"]]) == 0
+    assert capsys.readouterr().out.count("done, skipped") == 2
     assert {p: p.stat().st_mtime_ns for p in tiny_root.glob("runs/tiny/*/summary.json")} == before
 
 

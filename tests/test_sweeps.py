@@ -71,8 +71,10 @@ def test_traced_grid_equals_separate_static_runs_and_compiles_once(layer_update)
     out2 = train(keys, other)
     assert train._cache_size() == 1
     assert not np.allclose(out.metrics.loss, out2.metrics.loss, equal_nan=True)
-    # every grid point equals a run of its own with the value set statically
-    for r, point in enumerate(g.points):
+    # a grid point equals a run of its own with the value set statically: the two
+    # corners (both lr and both gamma values; each static run is a compilation)
+    for r in (0, len(g.points) - 1):
+        point = g.points[r]
         single = make_config(dict(cfg.to_dict(), sweep=(), **point))
         ref = jax.jit(make_train(single))(seed_keys(cfg.seed, 1)[0])
         if layer_update == "vmap":
