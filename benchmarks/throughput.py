@@ -414,18 +414,18 @@ def main(argv=None):
 
     # 1. update step, LF vs matched DQN
     rows = []
+    # --quick checks that every kind of row is made and rendered, each layout once
+    # (every row is a compilation, and the test suite runs --quick)
+    update_rows = (
+        (("lf", "stored", "vmap"), ("lf", "stored", "fused"), ("lf", "burn_in", "loop"), ("dqn", "stored", "vmap"))
+        if q
+        else tuple((a, c, lu) for a, c in (("lf", "stored"), ("lf", "burn_in")) for lu in ("vmap", "loop", "fused"))
+        + (("dqn", "stored", "vmap"),)
+    )
     for batch in (32,) if q else (32, 256):
         cfgs = [
             make_config(agent=agent, layers=lf_layers, batch_size=batch, context=context, layer_update=lu)
-            for agent, context, lu in (
-                ("lf", "stored", "vmap"),
-                ("lf", "stored", "loop"),
-                ("lf", "stored", "fused"),
-                ("lf", "burn_in", "vmap"),
-                ("lf", "burn_in", "loop"),
-                ("lf", "burn_in", "fused"),
-                ("dqn", "stored", "vmap"),
-            )
+            for agent, context, lu in update_rows
         ]
         rows += bench_updates(cfgs, spec, 2 * rep)
         for r in rows[-len(cfgs) :]:
@@ -452,7 +452,11 @@ def main(argv=None):
     res["train"] = []
     for env in ("breakout",) if q else ("breakout", "seaquest"):
         cfgs = []
-        for agent, lu in (("lf", "fused"), ("lf", "loop"), ("lf", "vmap"), ("dqn", "vmap")):
+        for agent, lu in (
+            (("lf", "fused"), ("dqn", "vmap"))
+            if q
+            else (("lf", "fused"), ("lf", "loop"), ("lf", "vmap"), ("dqn", "vmap"))
+        ):
             cfg = make_config(agent=agent, env=env, progress=False, layer_update=lu, **tiny)
             cfgs.append(cfg if q else make_config(dict(cfg.to_dict(), log_interval=8_000)))
         base = []

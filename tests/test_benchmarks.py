@@ -1,16 +1,21 @@
 """The benchmark module runs at a tiny size and writes valid JSON (no timings asserted)."""
 
 import json
+import os
 import subprocess
 import sys
 
 
 def test_throughput_quick(tmp_path):
+    # Only that every row is made and rendered is checked here, never a speed: XLA's
+    # backend at -O0 compiles the ~15 programs in about half the time.
+    flags = os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0"
     res = subprocess.run(
         [sys.executable, "-m", "benchmarks.throughput", "--quick", "--out", str(tmp_path)],
         capture_output=True,
         text=True,
         timeout=900,
+        env=dict(os.environ, XLA_FLAGS=flags.strip()),
     )
     assert res.returncode == 0, res.stderr[-2000:]
     files = list((tmp_path / "results").glob("*.json"))
