@@ -119,7 +119,7 @@ GRID = ["sweep.lr=[1e-3,3e-3]", "sweep.gamma=[0.9,0.99]", "num_seeds=4"]  # 2x2 
 
 def _env(devices=None, **extra):
     env = dict(os.environ, JAX_PLATFORMS="cpu", **extra)
-    env.pop("XLA_FLAGS", None)
+    env.pop("XLA_FLAGS", None)  # also the suite's -O0 (conftest): these check float order as users compile
     if devices:
         env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
     return env
