@@ -112,6 +112,9 @@ class Config:
     eval_epsilon: float = 0.05
     eval_max_steps: int = 20_000  # per-episode safety cap during evaluation
     eval_per_cell: bool = True  # also evaluate each cell alone and means of cells 1..i
+    # env steps between evaluations along the run (out/evals.csv; every head, as the final
+    # one); 0: only the final evaluation. Training's numbers do not depend on it.
+    eval_every: int = 0
     log_interval: int = 0  # env steps per metrics row; 0: total_steps/100
     progress: bool = True
     tensorboard: bool = False  # also every metrics row as scalars in out/tb/ (lfjax.tb; extra [tensorboard])
@@ -557,7 +560,7 @@ def validate(cfg: Config) -> None:
         "context_len",
     ):
         _check(getattr(cfg, key) >= 1, f"{key}={getattr(cfg, key)}: must be >= 1")
-    for key in ("learning_starts", "max_episode_steps", "log_interval", "checkpoint_every"):
+    for key in ("learning_starts", "max_episode_steps", "log_interval", "checkpoint_every", "eval_every"):
         _check(getattr(cfg, key) >= 0, f"{key}={getattr(cfg, key)}: must be >= 0")
     _check(0.0 <= cfg.gamma <= 1.0, f"gamma={cfg.gamma}: must be in [0, 1]")
     _check(cfg.lr > 0, f"lr={cfg.lr}: must be > 0")

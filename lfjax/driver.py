@@ -12,8 +12,9 @@ same calls one at a time to time them. The numbers are those of the pure
 
 Between two chunks :func:`drive` runs the optional :class:`Hooks`, in this
 order: the divergence guard, the metrics rows, the periodic checkpoint, the
-progress bar. A Ctrl-C (or SIGTERM) is held while a chunk's call runs, lands
-after it, and leaves a checkpoint of the newest state.
+evaluation along the run (``eval_every``), the progress bar. A Ctrl-C (or
+SIGTERM) is held while a chunk's call runs, lands after it, and leaves a
+checkpoint of the newest state.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ import contextlib
 import signal
 import sys
 import threading
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -81,12 +83,28 @@ def sharded_fns(trainer: Trainer, layout: sharding.Layout, donate: bool = True) 
     )
 
 
-def run_inputs(cfg: Config, grid: RunGrid, layout: sharding.Layout):
-    """Sharded (key data, hyper) of every run: run r is seed ``grid.seed[r]`` of its point,
-    so every grid point sees the same seeds (common random numbers across the grid)."""
+def run_key_data(cfg: Config, grid: RunGrid, layout: sharding.Layout) -> np.ndarray:
+    """Every run's key data, padded rows included (numpy ``[padded, 2]``): run r is
+    seed ``grid.seed[r]`` of its point, so every grid point sees the same seeds
+    (common random numbers across the grid)."""
     kd = np.asarray(jax.random.key_data(seed_keys(cfg.seed, cfg.num_seeds)))[grid.seed]
+    return sharding.pad_rows(layout, kd)
+
+
+def run_inputs(cfg: Config, grid: RunGrid, layout: sharding.Layout):
+    """Sharded (key data, hyper) of every run (:func:`run_key_data`)."""
     hyper = Hyper(*(sharding.pad_rows(layout, np.asarray(h)) for h in grid.hyper))
-    return sharding.from_global(layout, sharding.pad_rows(layout, kd)), sharding.from_global(layout, hyper)
+    return sharding.from_global(layout, run_key_data(cfg, grid, layout)), sharding.from_global(layout, hyper)
+
+
+def eval_key_data(s: Setup, chunk: int):
+    """Sharded key data for the evaluation after ``chunk`` chunks (``eval_every``): each
+    run's key folded with the chunk index, so no two points share episodes' dice and
+    the final evaluation keeps the run's own key (its numbers do not depend on
+    ``eval_every``)."""
+    keys = jax.random.wrap_key_data(run_key_data(s.cfg, s.grid, s.layout))
+    folded = jax.vmap(jax.random.fold_in, in_axes=(0, None))(keys, chunk)
+    return sharding.from_global(s.layout, np.asarray(jax.random.key_data(folded)))
 
 
 class Setup(NamedTuple):
@@ -169,9 +187,10 @@ def warm_up(s: Setup, carry: Carry) -> Carry:
     return carry
 
 
-def evaluate(s: Setup, carry: Carry) -> EvalResult:
-    """The trained policies' evaluation, as numpy rows of this process's runs (padding included)."""
-    return sharding.local(s.layout, s.fns.evaluate(carry.state.params, s.key_data))
+def evaluate(s: Setup, carry: Carry, key_data=None) -> EvalResult:
+    """The policies' evaluation, as numpy rows of this process's runs (padding included);
+    ``key_data``: another evaluation's keys (:func:`eval_key_data`), else the final one's."""
+    return sharding.local(s.layout, s.fns.evaluate(carry.state.params, s.key_data if key_data is None else key_data))
 
 
 # ---------------------------------------------------------------------------
@@ -283,6 +302,33 @@ class Progress:
         self.bar.close()
 
 
+class Evals:
+    """The evaluation along a run: every ``every`` chunks (0: never), written by
+    ``writer`` (:class:`lfjax.store.EvalWriter`); ``seconds`` it took this sitting."""
+
+    def __init__(self, every: int, writer: Any):
+        self.every, self.writer, self.seconds = every, writer, 0.0
+
+    def due(self, s: Setup, chunk: int) -> bool:
+        """After ``chunk`` chunks, before the last (the final evaluation is the run's own),
+        and not yet written (a resumed sitting redoes one its predecessor was stopped in)."""
+        steps = chunk * s.trainer.shape.chunk_steps
+        ok = self.every and chunk % self.every == 0 and 0 < chunk < s.trainer.shape.num_chunks
+        return bool(ok) and self.writer.last_step < steps
+
+    def run(self, s: Setup, carry: Carry) -> None:
+        t0 = time.perf_counter()
+        ev = evaluate(s, carry, eval_key_data(s, carry.chunk))
+        self.writer.write(carry.chunk * s.trainer.shape.chunk_steps, ev, s.labels)
+        self.seconds += time.perf_counter() - t0
+
+
+def evals(cfg: Config, trainer: Trainer, writer: Any) -> Evals:
+    """``eval_every`` (env steps) as a whole number of chunks, at least one."""
+    every = max(1, cfg.eval_every // trainer.shape.chunk_steps) if cfg.eval_every else 0
+    return Evals(every, writer)
+
+
 class Hooks(NamedTuple):
     """What :func:`drive` does between chunks and when it stops; each one optional."""
 
@@ -291,6 +337,7 @@ class Hooks(NamedTuple):
     guard: Callable[[ChunkMetrics, Any, int, list[dict]], None] | None = None
     rows: Any = None  # .write(metrics, labels) after each chunk, .close(): lfjax.store.MetricsWriter
     checkpoints: Checkpoints | None = None
+    evals: Evals | None = None  # after the checkpoint: an interrupt inside an evaluation loses no state
     progress: Progress | None = None
     # after an interrupt, once what could be saved is saved: the carry whose state
     # was checkpointed, or None when the interrupt came inside a chunk's call (state consumed)
@@ -344,6 +391,8 @@ def drive(s: Setup, carry: Carry, hooks: Hooks | None = None) -> Carry:
     written = carry.chunk  # chunks whose metrics rows are written
     pending = None  # metrics of the chunk `carry` has just finished, not yet written
     try:
+        if hooks.evals is not None and hooks.evals.due(s, carry.chunk):  # resumed where one was stopped
+            hooks.evals.run(s, carry)
         while carry.chunk < shape.num_chunks:
             # `carry.state` is donated: from this call on only its result exists, so an
             # interrupt is held until the call has returned it (then raised here)
@@ -358,6 +407,8 @@ def drive(s: Setup, carry: Carry, hooks: Hooks | None = None) -> Carry:
             ck = hooks.checkpoints
             if ck is not None and ck.every and carry.chunk % ck.every == 0 and carry.chunk < shape.num_chunks:
                 save_checkpoint(s.cfg, ck.pdir, to_host(s.layout, carry.state), carry.chunk)
+            if hooks.evals is not None and hooks.evals.due(s, carry.chunk):
+                hooks.evals.run(s, carry)
             if hooks.progress is not None:
                 hooks.progress.update(m)
     except KeyboardInterrupt:

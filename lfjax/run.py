@@ -31,7 +31,7 @@ from lfjax.envs import make_env
 from lfjax.errors import Diverged
 from lfjax.merge import merge, missing_shards
 from lfjax.sharding import initialize_from_env
-from lfjax.store import MetricsWriter, _mean, atomic_write_text, summarize_grid, train_returns
+from lfjax.store import EvalWriter, MetricsWriter, _mean, atomic_write_text, summarize_grid, train_returns
 from lfjax.tb import TensorBoardWriter, summary_writer_class
 
 USAGE = """usage: python -m lfjax.train [key=value ...]
@@ -140,10 +140,16 @@ def cli_hooks(s: driver.Setup, out: Path, pdir: Path, start: int, resume: bool) 
     rows = MetricsWriter(
         pdir / "metrics.csv", s.trainer.agent.num_cells, label_columns(cfg), keep_rows=keep, tensorboard=tb
     )
+    evals = None
+    if cfg.eval_every:
+        resume_step = start * shape.chunk_steps if resume else None
+        writer = EvalWriter(pdir / "evals.csv", label_columns(cfg), s.trainer.head_names, resume_step)
+        evals = driver.evals(cfg, s.trainer, writer)
     return driver.Hooks(
         guard=check_finite,  # looked up here, at the call: a test may replace lfjax.run.check_finite
         rows=rows,
         checkpoints=driver.checkpoints(cfg, s.trainer, pdir),
+        evals=evals,
         progress=driver.Progress(s, start, cfg.progress),
         interrupted=lambda carry: print(interrupted_line(out, carry is not None), file=sys.stderr),
     )
@@ -153,8 +159,9 @@ class Times(NamedTuple):
     """A sitting's clock: ``time.time()`` when run() began, and the seconds of its two phases."""
 
     start: float
-    train_seconds: float
+    train_seconds: float  # the chunks' (evaluations along the run not counted)
     eval_seconds: float
+    eval_along_seconds: float = 0.0  # eval_every's evaluations
 
 
 def summarize(s: driver.Setup, pdir: Path, ev, host, start: int, times: Times) -> dict:
@@ -204,6 +211,7 @@ def summarize(s: driver.Setup, pdir: Path, ev, host, start: int, times: Times) -
         wall_seconds=time.time() - times.start,
         train_seconds=times.train_seconds,
         eval_seconds=times.eval_seconds,
+        eval_along_seconds=times.eval_along_seconds,
         num_updates=int(np.asarray(host.num_updates)[0]),
         jax_version=jax.__version__,
         device=str(jax.devices()[0]),
@@ -246,12 +254,15 @@ def run(cfg: Config, out: Path, resume: bool = False) -> dict:
     hooks = cli_hooks(s, out, pdir, start, resume)
     t_train = time.time()
     carry = driver.drive(s, carry, hooks)
-    train_seconds = time.time() - t_train
+    along = hooks.evals.seconds if hooks.evals is not None else 0.0
+    train_seconds = time.time() - t_train - along
     host = driver.finish(s, hooks.checkpoints, carry)
     t_eval = time.time()
     ev = driver.evaluate(s, carry)
     eval_seconds = time.time() - t_eval
-    summary = summarize(s, pdir, ev, host, start, Times(t_start, train_seconds, eval_seconds))
+    if hooks.evals is not None:  # the curve ends at the final evaluation
+        hooks.evals.writer.write(s.trainer.shape.total_steps, ev, s.labels)
+    summary = summarize(s, pdir, ev, host, start, Times(t_start, train_seconds, eval_seconds, along))
     atomic_write_text(pdir / "summary.json", json.dumps(summary, indent=2))
     print(result_line(cfg, summary, pdir), flush=True)
     if jax.process_count() > 1:

@@ -189,6 +189,64 @@ class MetricsWriter:
             self.tensorboard.close()
 
 
+class EvalWriter:
+    """``evals.csv``: the evaluation along a run (``eval_every``), one row per
+    (point, run, head); the run's label columns, then ``env_steps``, ``head``
+    (the summary's head names, and ``greedy``: the acting head at epsilon 0),
+    ``return_mean`` over the episodes, ``episodes`` and ``capped`` (episodes cut
+    at ``eval_max_steps``). Appended a point at a time, so a run that dies keeps
+    every point before it.
+    """
+
+    def __init__(self, path: Path, label_cols: list[str], head_names: tuple[str, ...], resume_step: int | None = None):
+        """``resume_step``: resume, keeping the rows of points at or before that env step."""
+        self.path = path
+        self.label_cols = label_cols
+        self.head_names = tuple(head_names)
+        self.cols = label_cols + ["env_steps", "head", "return_mean", "episodes", "capped"]
+        kept = []
+        if resume_step is not None and path.exists():
+            with open(path, newline="") as f:
+                kept = [r for r in csv.DictReader(f) if int(r["env_steps"]) <= resume_step]
+        self.last_step = max((int(r["env_steps"]) for r in kept), default=-1)
+        with open(path, "w", newline="") as f:
+            w = csv.DictWriter(f, self.cols)
+            w.writeheader()
+            w.writerows(kept)
+
+    def write(self, env_steps: int, ev, labels: list[dict]) -> None:
+        """``ev``: the EvalResult of this process's runs (numpy rows; padding beyond ``labels`` dropped)."""
+        returns, capped = np.asarray(ev.returns), np.asarray(ev.capped)  # [R, P, episodes]
+        greedy, greedy_capped = np.asarray(ev.greedy_returns), np.asarray(ev.greedy_capped)  # [R, episodes]
+        rows = []
+        for i, label in enumerate(labels):
+            per_head = [(h, returns[i, p], capped[i, p]) for p, h in enumerate(self.head_names)]
+            for head, r, c in [*per_head, ("greedy", greedy[i], greedy_capped[i])]:
+                row = [label[k] for k in self.label_cols]
+                rows.append(row + [env_steps, head, float(r.mean()), r.size, int(c.sum())])
+        with open(self.path, "a", newline="") as f:
+            csv.writer(f).writerows(rows)
+        self.last_step = env_steps
+
+
+def read_evals(path: Path) -> list[dict]:
+    """``evals.csv`` back as rows of ``{column: value}`` (numbers as numbers)."""
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    for r in rows:
+        for k in r:
+            if k != "head":
+                r[k] = _number(r[k])
+    return rows
+
+
+def _number(text: str) -> int | float:
+    try:
+        return int(text)
+    except ValueError:
+        return float(text)
+
+
 def read_metrics(path: Path, num_runs: int) -> dict[str, np.ndarray]:
     """``metrics.csv`` back as ``{column: [runs, chunks]}`` (rows are chunk-major, runs in order)."""
     with open(path, newline="") as f:
