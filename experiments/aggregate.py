@@ -66,6 +66,40 @@ def bootstrap_ci(x, statistic=iqm, confidence: float = 0.95, n_resamples: int = 
     return float(res.confidence_interval.low), float(res.confidence_interval.high)
 
 
+class Difference(NamedTuple):
+    diff: float  # mean(a) - mean(b)
+    lo: float  # percentile-bootstrap 95% interval, seeds resampled within each group
+    hi: float
+
+    def verdict(self) -> str:
+        """A claim that ``a`` beats ``b``: supported when the interval is above 0,
+        contradicted below it, else undecided by these seeds."""
+        if self.lo > 0:
+            return "supported"
+        if self.hi < 0:
+            return "not supported"
+        return "inconclusive at this budget"
+
+
+def difference(a, b, confidence: float = 0.95, n_resamples: int = 2000, seed: int = 0) -> Difference:
+    """mean(a) - mean(b) of two independent groups of per-seed scores, with a
+    percentile-bootstrap interval (each group resampled with replacement)."""
+    x, y = _scores(a), _scores(b)
+    d = float(x.mean() - y.mean())
+    if x.size < 2 or y.size < 2 or (np.all(x == x[0]) and np.all(y == y[0])):
+        return Difference(d, d, d)
+    res = stats.bootstrap(
+        (x, y),
+        lambda u, v, axis: np.mean(u, axis=axis) - np.mean(v, axis=axis),
+        n_resamples=n_resamples,
+        confidence_level=confidence,
+        method="percentile",
+        vectorized=True,
+        rng=np.random.default_rng(seed),
+    )
+    return Difference(d, float(res.confidence_interval.low), float(res.confidence_interval.high))
+
+
 def aggregate(x, seed: int = 0) -> Aggregate:
     a = _scores(x)
     m, se = mean_se(a)

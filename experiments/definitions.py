@@ -15,9 +15,8 @@ from dataclasses import dataclass
 MINATAR_GAMES = ("breakout", "asterix", "freeway", "space_invaders", "seaquest")
 CLASSIC_GAMES = ("cartpole", "acrobot", "mountain_car")
 
-# variant -> config overrides (on top of the budget's preset). The single-cell
-# ablation keeps the bottom cell's width of the agent's preset (filled in by
-# :func:`variant_overrides`, which knows the preset).
+# variant -> config overrides (on top of the budget's preset). The single cell's
+# width is filled in by :func:`run_overrides`, which knows the preset and the env.
 VARIANTS: dict[str, dict] = {
     "lf": dict(agent="lf"),
     "ad": dict(agent="ad"),
@@ -25,6 +24,7 @@ VARIANTS: dict[str, dict] = {
     "dqn_minatar": dict(agent="dqn_minatar"),
     "lf-nofwd": dict(agent="lf", forward_connections=False),
     "ad-nofwd": dict(agent="ad", forward_connections=False),
+    # one cell with the full stack's parameter count (its width: matched_single_width)
     "lf-single": dict(agent="lf", single_cell=True),
     "ad-single": dict(agent="ad", single_cell=True),
     # the AD reference's context: re-run the network over the 10 steps before each sampled one
@@ -95,6 +95,11 @@ class Experiment:
     variants: tuple[str, ...]
     description: str
     per_cell_games: tuple[str, ...] = ()  # games of the per-cell (each cell alone) figure
+    # at least this many seeds, whatever the budget's (a run with more than the budget's
+    # is its own run, ``<game>-<variant>-<n>seeds``: not shared with other experiments)
+    min_seeds: int = 0
+    # evaluations along each run (``eval_every`` = steps / eval_points; evals.csv), 0: none
+    eval_points: int = 0
 
 
 EXPERIMENTS = {
@@ -109,7 +114,11 @@ EXPERIMENTS = {
         "ablations",
         ("seaquest", "asterix"),
         ("lf", "lf-nofwd", "lf-single", "ad", "ad-nofwd", "ad-single"),
-        "Forward connections off and a single cell, for lf and ad, on Seaquest and Asterix",
+        "Forward connections off and a single cell (as many parameters as the stack), for lf and ad, on Seaquest"
+        " and Asterix; every head evaluated at 5 points along each run",
+        per_cell_games=("seaquest", "asterix"),
+        min_seeds=5,  # the fidelity issue's 3 cannot tell these differences from noise
+        eval_points=5,
     ),
     "classic": Experiment(
         "classic",
@@ -134,10 +143,12 @@ class RunSpec:
     game: str
     variant: str
     budget: str
+    seeds: int = 0  # more than the budget's (Experiment.min_seeds); 0: the budget's
+    eval_points: int = 0
 
     @property
     def name(self) -> str:
-        return f"{self.game}-{self.variant}"
+        return f"{self.game}-{self.variant}" + (f"-{self.seeds}seeds" if self.seeds else "")
 
 
 def runs_of(experiment: str, budget: str, games=None, variants=None) -> list[RunSpec]:
@@ -147,8 +158,9 @@ def runs_of(experiment: str, budget: str, games=None, variants=None) -> list[Run
         bad = sorted(set(chosen or ()) - set(allowed))
         if bad:
             raise ValueError(f"{label}={','.join(bad)} not in experiment {experiment!r}; accepted: {','.join(allowed)}")
+    seeds = exp.min_seeds if exp.min_seeds > BUDGETS[budget].num_seeds else 0
     return [
-        RunSpec(g, v, budget)
+        RunSpec(g, v, budget, seeds, exp.eval_points)
         for g in exp.games
         if not games or g in games
         for v in exp.variants
@@ -164,13 +176,38 @@ def run_overrides(spec: RunSpec) -> dict:
     over = dict(VARIANTS[spec.variant])
     single = over.pop("single_cell", False)
     steps = b.steps_for(spec.game)
-    over.update(env=spec.game, preset=b.preset, total_steps=steps, num_seeds=b.num_seeds, progress=False)
+    num_seeds = spec.seeds or b.num_seeds
+    over.update(env=spec.game, preset=b.preset, total_steps=steps, num_seeds=num_seeds, progress=False)
     over.update(dict(b.extra))
     if over["agent"] == "dqn_minatar":  # its own net and one env: the tiny sizes do not apply
         for k in ("layers", "dqn_layers", "num_envs"):
             over.pop(k, None)
     if single:
-        base = make_config({k: v for k, v in over.items()})
-        over["layers"] = (base.layers[0],)
+        over["layers"] = (matched_single_width(make_config(over)),)
     over["checkpoint_every"] = max(1, steps // b.checkpoints)
+    if spec.eval_points:
+        over["eval_every"] = steps // spec.eval_points
     return over
+
+
+def matched_single_width(cfg) -> int:
+    """The width W of one cell whose parameter count is nearest the stack ``cfg.layers``'s
+    (same agent, same cell wiring, same env): the single-cell ablation then tests depth
+    at equal capacity, not a smaller net. The smaller W on a tie."""
+    from lfjax.accounting import lf_accounting
+    from lfjax.config import make_config
+    from lfjax.envs import make_env
+
+    env = make_env(cfg.env, cfg.sticky_prob, cfg.max_episode_steps)
+
+    def params(w: int) -> int:
+        return lf_accounting(make_config(cfg.to_dict(), layers=(w,)), env.obs_dim, env.num_actions).num_params
+
+    target = lf_accounting(cfg, env.obs_dim, env.num_actions).num_params
+    lo, hi = 1, sum(cfg.layers)
+    while params(hi) < target:  # a single cell grows slower than the stack: widen the bracket
+        hi *= 2
+    while hi - lo > 1:  # params(lo) < target <= params(hi); the count grows with W
+        mid = (lo + hi) // 2
+        lo, hi = (mid, hi) if params(mid) < target else (lo, mid)
+    return lo if target - params(lo) <= params(hi) - target else hi

@@ -16,8 +16,8 @@ from pathlib import Path
 import numpy as np
 
 from experiments import paper
-from experiments.aggregate import aggregate, curve_mean_se, learning_curves
-from experiments.definitions import BUDGETS, EXPERIMENTS, MINATAR_GAMES, runs_of
+from experiments.aggregate import aggregate, curve_mean_se, difference, learning_curves, mean_se
+from experiments.definitions import BUDGETS, EXPERIMENTS, MINATAR_GAMES, RunSpec, runs_of
 
 DEFAULT_ROOT = Path(__file__).resolve().parent / "results"
 PROTOCOL = (
@@ -60,6 +60,7 @@ class RunRecord:
     summary: dict | None = None
     wall_seconds: float = 0.0  # over all sittings
     diverged: str | None = None  # the divergence message, if the run diverged
+    evals: list = field(default_factory=list)  # evals.csv rows (eval_every): every head along the run
 
     @property
     def done(self) -> bool:
@@ -79,6 +80,10 @@ def load_run(path: Path, budget: str, game: str, variant: str) -> RunRecord | No
             rec.rows = list(csv.DictReader(f))
     if (path / "summary.json").is_file():
         rec.summary = json.loads((path / "summary.json").read_text())
+    if (path / "evals.csv").is_file():
+        from lfjax.store import read_evals
+
+        rec.evals = read_evals(path / "evals.csv")
     if (path / "diverged.json").is_file():
         rec.diverged = json.loads((path / "diverged.json").read_text())["message"]
     if (path / "sittings.json").is_file():
@@ -178,6 +183,43 @@ def plot_per_cell(runs: dict, games, variant: str, path: Path, title: str) -> bo
     return True
 
 
+def plot_heads_along(runs: dict, games, variant: str, path: Path, title: str) -> bool:
+    """Return of every head (each cell alone, the means of cells 0..i, the acting
+    head) against env steps, from the evaluations along each run (evals.csv):
+    when, if ever, the upper cells overtake the lower ones. Mean +- SE over seeds."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    recs = [(g, runs.get((g, variant))) for g in games]
+    recs = [(g, r) for g, r in recs if r and r.evals]
+    if not recs:
+        return False
+    fig, axes = plt.subplots(1, len(recs), figsize=(4.8 * len(recs), 3.6), squeeze=False)
+    for ax, (g, r) in zip(axes[0], recs, strict=True):
+        heads = list(dict.fromkeys(e["head"] for e in r.evals if e["head"] != "greedy"))
+        for h in heads:
+            steps = sorted({e["env_steps"] for e in r.evals if e["head"] == h})
+            by = [[e["return_mean"] for e in r.evals if e["head"] == h and e["env_steps"] == st] for st in steps]
+            ms = [mean_se(x) for x in by]
+            m = np.array([a for a, _ in ms])
+            se = np.nan_to_num(np.array([b for _, b in ms]))
+            ax.plot(steps, m, marker="o", ms=3, lw=2.2 if h == "act" else 1.2, label=h)
+            ax.fill_between(steps, m - se, m + se, alpha=0.12)
+        n = len({e["seed"] for e in r.evals})
+        ax.set_title(f"{_title(g)} ({variant}, {n} seeds)")
+        ax.set_xlabel("env steps")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    axes[0][0].set_ylabel("eval return (eps 0.05)")
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return True
+
+
 # ---------------------------------------------------------------------------
 # RESULTS.md
 # ---------------------------------------------------------------------------
@@ -209,6 +251,7 @@ def experiment_section(root: Path, name: str, budget: str, figures: list[str]) -
     if not any(runs.values()):
         return []
     b = BUDGETS[budget]
+    seeds = max(b.num_seeds, exp.min_seeds)
     lines = [f"## {name}, budget `{budget}`", "", exp.description + ".", ""]
     lines += [f"![{name} {budget}]({f})" for f in figures] + ([""] if figures else [])
     is_minatar = all(g in MINATAR_GAMES for g in exp.games)
@@ -223,7 +266,7 @@ def experiment_section(root: Path, name: str, budget: str, figures: list[str]) -
         lines.append("| " + " | ".join(row) + " |")
     lines += [
         "",
-        f"Ours: **train / eval** (see Protocol), mean ± SE over {b.num_seeds} seeds, budget `{budget}` (preset "
+        f"Ours: **train / eval** (see Protocol), mean ± SE over {seeds} seeds, budget `{budget}` (preset "
         f"`{b.preset}`). The paper's columns: its curves (training returns) read at the same step count.",
         "",
         "| run | seeds | env steps | train: mean ± SE | train IQM [95% CI] | train per seed | eval: mean ± SE "
@@ -242,7 +285,7 @@ def experiment_section(root: Path, name: str, budget: str, figures: list[str]) -
         met = "-" if goal is None else f"{goal:g}: " + ("met" if t.mean >= goal else f"missed by {goal - t.mean:.1f}")
         greedy = _fmt(float(np.mean(s["greedy_return"]))) if s.get("greedy_return") else "-"
         lines.append(
-            f"| {g}-{v} | {a.n} | {s['total_steps']:,} | {_fmt(t.mean)} ± {_fmt(t.se)} | "
+            f"| {rec.name} | {a.n} | {s['total_steps']:,} | {_fmt(t.mean)} ± {_fmt(t.se)} | "
             f"{_fmt(t.iqm)} [{_fmt(t.iqm_lo)}, {_fmt(t.iqm_hi)}] | {', '.join(_fmt(x) for x in tr)} | "
             f"{_fmt(a.mean)} ± {_fmt(a.se)} | {', '.join(_fmt(x) for x in s['final_return'])} | {greedy} | {met} | "
             f"{_minutes(rec.wall_seconds)} | {s['total_steps'] * a.n / max(rec.wall_seconds, 1e-9):.0f} |"
@@ -270,8 +313,60 @@ def experiment_section(root: Path, name: str, budget: str, figures: list[str]) -
             left = 1 - (rec.steps_done / steps if rec and not rec.diverged else 0)
             eta = ""
             if v in rates:
-                eta = f"; ~{_minutes(steps * b.num_seeds * left / rates[v])} more at this budget's {v} rate"
-            lines.append(f"- {g}-{v}: {state}{eta}")
+                eta = f"; ~{_minutes(steps * seeds * left / rates[v])} more at this budget's {v} rate"
+            lines.append(f"- {RunSpec(g, v, budget, seeds if seeds > b.num_seeds else 0).name}: {state}{eta}")
+    return lines + [""]
+
+
+# The ablations' claims (the paper's, section 5): (claim, what it compares, the ablated variant)
+CLAIMS = (
+    ("forward connections carry what the lower cells need", "full vs forward connections off", "-nofwd"),
+    ("depth helps, though no error crosses cells", "full vs one cell of as many parameters", "-single"),
+)
+
+
+def claims_section(runs: dict, games) -> list[str]:
+    """Each claim of the ablations as a verdict per (game, agent): the difference of
+    mean training returns (full minus ablated; for the upper cells, top cell minus
+    bottom cell of the full run's final evaluation, paired by seed) with a 95%
+    bootstrap interval over seeds. Supported: the interval is above 0."""
+    lines = [
+        "Claims (the paper: the full network ahead of each ablation, and its upper cells using what the lower "
+        "compute). Difference of means with a 95% percentile-bootstrap interval over seeds; supported when the "
+        "interval is above 0, not supported when below, else inconclusive at this budget.",
+        "",
+        "| claim | game | agent | full | other | difference [95% CI] | verdict |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    waiting = []
+    for g in games:
+        for agent in ("lf", "ad"):
+            full = runs.get((g, agent))
+            for claim, what, suffix in CLAIMS:
+                other = runs.get((g, agent + suffix))
+                if not (full and full.done and other and other.done):
+                    waiting.append(f"{claim} ({g}, {agent})")
+                    continue
+                a, b = train_return(full), train_return(other)
+                d = difference(a, b)
+                lines.append(
+                    f"| {claim} ({what}) | {_title(g)} | {agent} | {_fmt(np.mean(a))} | {_fmt(np.mean(b))} "
+                    f"| {_fmt(d.diff)} [{_fmt(d.lo)}, {_fmt(d.hi)}] | {d.verdict()} |"
+                )
+            if not (full and full.done):
+                waiting.append(f"upper cells ({g}, {agent})")
+                continue
+            per_head = full.summary["eval_return_per_head"]
+            cells = sorted(h for h in per_head if h.startswith("cell"))
+            top, bottom = np.array(per_head[cells[-1]]), np.array(per_head[cells[0]])
+            d = difference(top - bottom, np.zeros_like(top))
+            lines.append(
+                f"| the upper cells use what the lower compute ({cells[-1]} vs cell0, final eval) | {_title(g)} "
+                f"| {agent} | {_fmt(top.mean())} | {_fmt(bottom.mean())} | {_fmt(d.diff)} [{_fmt(d.lo)}, "
+                f"{_fmt(d.hi)}] | {d.verdict()} |"
+            )
+    if waiting:
+        lines += ["", "Waiting for runs: " + "; ".join(waiting) + "."]
     return lines + [""]
 
 
@@ -301,7 +396,14 @@ def write_report(root: Path = DEFAULT_ROOT, md_path: Path | None = None) -> Path
                 pc = root / f"{name}-{budget}-per-cell.png"
                 if plot_per_cell(runs, exp.per_cell_games, "lf", pc, "LF: each cell alone and means of cells 0..i"):
                     figs.append(os.path.relpath(pc, md_path.parent))
+            for v in ("lf", "ad") if exp.eval_points else ():
+                pa = root / f"{name}-{budget}-heads-{v}.png"
+                what = f"{v}: every head along the run (each cell alone, means of cells 0..i)"
+                if plot_heads_along(runs, exp.per_cell_games, v, pa, what):
+                    figs.append(os.path.relpath(pa, md_path.parent))
             body += experiment_section(root, name, budget, figs)
+            if name == "ablations":
+                body += claims_section(runs, exp.games)
     if len(body) == 6:  # the header only: no experiment has a run yet
         body += [
             "No experiment has run on this protocol yet (`python -m experiments.run NAME budget=cpu`). The runs of the",

@@ -13,6 +13,7 @@ from experiments import report
 from experiments import run as exprun
 from experiments.aggregate import aggregate, bootstrap_ci, curve_mean_se, iqm, learning_curves, mean_se
 from experiments.definitions import RunSpec, run_overrides, runs_of
+from lfjax.config import make_config
 
 # ---------------------------------------------------------------------------
 # Aggregation, by hand
@@ -69,6 +70,14 @@ def test_learning_curves_carry_the_last_return_forward():
 # ---------------------------------------------------------------------------
 
 
+def _params(over: dict) -> int:
+    from lfjax.accounting import lf_accounting
+    from lfjax.envs import make_env
+
+    env = make_env(over["env"])
+    return lf_accounting(make_config(over), env.obs_dim, env.num_actions).num_params
+
+
 def test_definitions_cover_the_paper_grid():
     assert len(runs_of("minatar", "cpu")) == 5 * 4
     assert {s.game for s in runs_of("ablations", "cpu")} == {"seaquest", "asterix"}
@@ -78,9 +87,25 @@ def test_definitions_cover_the_paper_grid():
     pap = run_overrides(RunSpec("seaquest", "ad", "paper"))
     assert (pap["total_steps"], pap["num_seeds"], pap["preset"]) == (5_000_000, 10, "paper")
     assert run_overrides(RunSpec("seaquest", "lf-nofwd", "cpu"))["forward_connections"] is False
-    assert run_overrides(RunSpec("seaquest", "lf-single", "cpu"))["layers"] == (128,)
-    assert run_overrides(RunSpec("seaquest", "lf-single", "paper"))["layers"] == (400,)
-    assert run_overrides(RunSpec("asterix", "ad-single", "cpu"))["layers"] == (64,)
+    # the ablations: 5 seeds (their own runs at the cpu budget), 5 evaluations along each
+    abl = {(s.game, s.variant): s for s in runs_of("ablations", "cpu")}
+    assert abl[("seaquest", "lf")].name == "seaquest-lf-5seeds"
+    over = run_overrides(abl[("seaquest", "lf")])
+    assert (over["num_seeds"], over["eval_every"]) == (5, 200_000)
+    assert runs_of("ablations", "paper")[0].name == "seaquest-lf"  # 10 seeds already: shared with minatar
+    # one cell as wide as gives the stack's parameter count, to the nearest width
+    for spec in (
+        abl[("seaquest", "lf-single")],
+        abl[("asterix", "ad-single")],
+        RunSpec("asterix", "lf-single", "paper"),
+    ):
+        single = run_overrides(spec)
+        stack = run_overrides(RunSpec(spec.game, spec.variant.replace("-single", ""), spec.budget, spec.seeds))
+        (w,) = single["layers"]
+        layers = make_config(stack).layers
+        assert len(layers) == 3 and w > layers[0]
+        gap = {d: abs(_params(dict(single, layers=(w + d,))) - _params(stack)) for d in (-1, 0, 1)}
+        assert gap[0] <= min(gap[-1], gap[1]) and gap[0] < 0.01 * _params(stack), (spec, gap)
     with pytest.raises(ValueError, match="agents=nope"):
         runs_of("classic", "cpu", variants=("nope",))
 
@@ -101,7 +126,7 @@ def test_bad_arguments_are_one_line_errors(capsys):
 SUBSETS = {  # slices of the experiments (CI time; every env and agent has its own smoke test elsewhere)
     "classic": ["games=cartpole", "agents=lf,dqn"],
     "minatar": ["games=breakout", "agents=lf,dqn_minatar"],
-    "ablations": ["games=asterix", "agents=ad-single"],
+    "ablations": ["games=asterix", "agents=ad"],  # 5 seeds, evaluated along the run
 }
 
 
@@ -128,14 +153,20 @@ def test_tiny_experiment_writes_csvs_figure_and_table(tiny_root, name):
         d = exprun.run_dir(tiny_root, s)
         with open(d / "metrics.csv", newline="") as f:
             rows = list(csv.DictReader(f))
-        assert {int(r["seed"]) for r in rows} == {0, 1}
+        n = s.seeds or 2  # the ablations: at least 5
+        assert {int(r["seed"]) for r in rows} == set(range(n))
         summary = json.loads((d / "summary.json").read_text())
-        assert len(summary["final_return"]) == 2
+        assert len(summary["final_return"]) == n
+        # the ablations evaluate every head along the run: 5 points, the last the final evaluation
+        assert (d / "evals.csv").is_file() == bool(s.eval_points)
         assert not (d / "checkpoint" / "state.msgpack").exists()  # finished: no replay kept
-        assert f"| {s.name} | 2 |" in md  # a detailed table row with measured numbers
+        assert f"| {s.name} | {n} |" in md  # a detailed table row with measured numbers
     assert (tiny_root / f"{name}-tiny.png").stat().st_size > 1000
     if name == "minatar":
         assert (tiny_root / "minatar-tiny-per-cell.png").is_file()
+    if name == "ablations":
+        assert (tiny_root / "ablations-tiny-heads-ad.png").stat().st_size > 1000
+        assert "ablations-tiny-heads-ad.png" in md
     assert "Still missing at budget `tiny`" in md  # the slices leave runs out, and the table says so
 
 
@@ -281,3 +312,32 @@ def test_a_diagnostic_sweep_runs_skips_and_reports(tmp_path, monkeypatch, capsys
     assert sweeps.main(["tinysweep", "a"]) == 0  # done: skipped, not rerun
     assert "tinysweep/a: done" in capsys.readouterr().out
     assert sweeps.main(["tinysweep", "nope"]) == 2
+
+
+def test_difference_and_its_verdict_by_hand():
+    from experiments.aggregate import difference
+
+    assert difference([1.0, 1.0, 1.0], [0.0, 0.0, 0.0]) == (1.0, 1.0, 1.0)
+    d = difference([10.0, 11.0, 12.0, 13.0, 14.0], [0.0, 1.0, 2.0, 3.0, 4.0])
+    assert d.diff == 10.0 and 8.0 <= d.lo < 10.0 < d.hi <= 12.0 and d.verdict() == "supported"
+    assert difference([0.0, 1.0, 2.0], [10.0, 11.0, 12.0]).verdict() == "not supported"
+    assert difference([1.0, 2.0, 3.0, 4.0, 5.0], [0.0, 1.0, 2.0, 3.0, 4.0]).verdict() == "inconclusive at this budget"
+
+
+def test_claims_get_a_verdict_from_the_runs_they_compare():
+    def rec(variant, train, heads=None):
+        r = report.RunRecord(variant, "cpu", "seaquest", variant, dict(num_seeds=len(train)))
+        r.summary = dict(train_return=train, eval_return_per_head=heads or {"act": train})
+        return r
+
+    full = rec("lf", [10.0, 11.0, 12.0, 13.0, 14.0], {"cell0": [1.0] * 5, "cell1": [2.0] * 5, "cell2": [3.0] * 5})
+    runs = {("seaquest", "lf"): full, ("seaquest", "lf-nofwd"): rec("lf-nofwd", [0.0, 1.0, 2.0, 3.0, 4.0])}
+    md = "\n".join(report.claims_section(runs, ["seaquest"]))
+    assert (
+        "| forward connections carry what the lower cells need (full vs forward connections off) | Seaquest | lf" in md
+    )
+    assert "| 10.0 [" in md and "| supported |" in md
+    assert "| the upper cells use what the lower compute (cell2 vs cell0, final eval) | Seaquest | lf | 3.0 | 1.0" in md
+    # what has not run yet is listed, not judged
+    assert "Waiting for runs: depth helps, though no error crosses cells (seaquest, lf)" in md
+    assert "(seaquest, ad)" in md
