@@ -1,13 +1,13 @@
 """``learner=pqn``: replay-free Q(lambda) on many parallel envs (PQN, Gallici et al. 2024),
 with every cell learning from its own targets.
 
-One iteration of the learner (the trainer's ``train_chunk`` runs
-``blocks_per_chunk`` of them, :func:`lfjax.trainer.make_trainer`):
+One iteration of the learner is :func:`block` (the trainer's ``train_chunk`` runs
+``blocks_per_chunk`` of them, :func:`lfjax.trainer.chunk`):
 
 1. **rollout**: ``num_envs`` envs step ``rollout_steps`` (T) steps in a
-   ``lax.scan``, acting epsilon-greedy on the acting head's Q (the trainer's
-   shared env step, the replay learner's own); the context h_{t-1} is carried
-   and reset to zeros at every episode start;
+   ``lax.scan`` (:func:`lfjax.rollout.rollout`), acting epsilon-greedy on the
+   acting head's Q (:func:`lfjax.rollout.env_step`, the replay learner's own);
+   the context h_{t-1} is carried and reset to zeros at every episode start;
 2. **targets**, once per rollout, with the rollout's parameters: one batched
    forward over the T x E next states (the final observation where an episode
    ended, seen in the acting-time context h_t) gives every cell's Q-values;
@@ -36,13 +36,15 @@ each cell's loss is a function of its own parameters only.
 
 from __future__ import annotations
 
+import functools
 from typing import Any, NamedTuple
 
 import chex
 import jax
 import jax.numpy as jnp
 
-from lfjax import losses
+from lfjax import losses, rollout
+from lfjax.rollout import BlockStats, Static, TrainState
 
 
 class Samples(NamedTuple):
@@ -112,3 +114,33 @@ def epochs(fit, params, opt_state, samples: Samples, key, num_epochs: int, num_m
         epoch, (params, opt_state, jnp.int32(0)), jax.random.split(key, num_epochs)
     )
     return params, opt_state, m
+
+
+def block(static: Static, ts: TrainState, t0: jax.Array) -> tuple[TrainState, BlockStats]:
+    """One iteration: a rollout of ``rollout_steps`` env steps, every cell's
+    Q(lambda) targets from the rollout's parameters, then ``num_epochs`` x
+    ``num_minibatches`` ``Agent.fit`` steps; the block's sums for its chunk.
+
+    ``t0`` (the block's first vectorised step) is the replay learner's write slot;
+    pqn writes nothing, so it is unused here.
+    """
+    del t0
+    cfg, agent = static.cfg, static.agent
+    ts, ro, stats = rollout.rollout(static, ts, static.shape.acts_per_block)  # ro: EnvStep [T, E, ...]
+    q_rollout = jax.vmap(functools.partial(rollout.q_batch, agent), in_axes=(None, 0, 0))  # over T
+    q_next, _ = q_rollout(ts.params, ro.next_context, ro.next_obs)  # [T, E, C, A], rollout params
+    y = cell_lambda_targets(ro.reward, ro.terminated, ro.truncated, q_next, ts.hyper.gamma, cfg.td_lambda)
+    samples = flatten(Samples(obs=ro.obs, context=ro.context, action=ro.action, y=y))
+    key, k_epochs = jax.random.split(ts.key)
+    n0 = ts.num_updates
+    linear = cfg.lr_decay == "linear"
+
+    def lr_scale(i):  # i: update i of this block; the linear decay runs over the whole run's updates
+        return rollout.lr_scale(static, n0 + i) if linear else jnp.float32(1.0)
+
+    params, opt_state, m = epochs(
+        agent.fit, ts.params, ts.opt_state, samples, k_epochs, cfg.num_epochs, cfg.num_minibatches, ts.hyper, lr_scale
+    )
+    ts = ts._replace(params=params, opt_state=opt_state, num_updates=n0 + static.shape.updates_per_block, key=key)
+    stats = rollout.sum_steps(stats)
+    return ts, BlockStats(*stats, jnp.sum(m.loss, (0, 1)), jnp.sum(m.q_mean, (0, 1)))
