@@ -214,6 +214,11 @@ SWEEPS = {
             "lf-ratio32-t1000-scaled-q": dict(
                 agent="lf", num_envs=4, train_every=4, target_update_every=1000, scaled_q=True
             ),
+            # the preset with rewards x 0.1 for the learner: is a LayerNorm cell's Q range
+            # (|Q| <= ||h||_1 ~ 0.8 g W) what keeps LF's Q (40-64) below DQN's (81-89) at 200k?
+            "lf-ratio32-t1000-reward0.1": dict(
+                agent="lf", num_envs=4, train_every=4, target_update_every=1000, reward_scale=0.1
+            ),
         },
     ),
 }

@@ -107,6 +107,9 @@ class Config:
     num_minibatches: int = 32  # pqn: M minibatches per pass (of rollout_steps*num_envs/M samples)
     td_lambda: float = 0.65  # pqn: lambda of the Q(lambda) targets (0: one-step Q-learning)
     lr_decay: str = "none"  # linear: lr decays linearly to 0 over the run's updates
+    # the learner's rewards are r * reward_scale (the TD targets, so Q's scale); every
+    # return reported (metrics, evaluations, summary) is the env's own
+    reward_scale: float = 1.0
     # ---- evaluation, logging, outputs -------------------------------------
     eval_episodes: int = 64
     eval_epsilon: float = 0.05
@@ -564,6 +567,7 @@ def validate(cfg: Config) -> None:
         _check(getattr(cfg, key) >= 0, f"{key}={getattr(cfg, key)}: must be >= 0")
     _check(0.0 <= cfg.gamma <= 1.0, f"gamma={cfg.gamma}: must be in [0, 1]")
     _check(cfg.lr > 0, f"lr={cfg.lr}: must be > 0")
+    _check(cfg.reward_scale > 0, f"reward_scale={cfg.reward_scale}: must be > 0")
     _check(0.0 <= cfg.sticky_prob <= 1.0, f"sticky_prob={cfg.sticky_prob}: must be in [0, 1]")
     for key in ("eps_start", "eps_end", "eval_epsilon"):
         v = getattr(cfg, key)

@@ -258,7 +258,8 @@ def env_step(static: Static, ts: TrainState) -> tuple[TrainState, EnvStep, StepS
         context=ts.context,
         is_first=ts.is_first,
         action=action.astype(jnp.int32),
-        reward=reward,
+        # what the learner sees; returns and metrics stay in the env's own units
+        reward=reward if static.cfg.reward_scale == 1.0 else reward * static.cfg.reward_scale,
         terminated=terminated,
         truncated=truncated,
         next_obs=final_obs,

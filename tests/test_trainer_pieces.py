@@ -190,3 +190,14 @@ def test_evaluation_heads_share_episodes():
     np.testing.assert_array_equal(length, ev.lengths[0])
     np.testing.assert_array_equal(capped, ev.capped[0])
     assert (np.asarray(length) <= st.cfg.eval_max_steps).all()
+
+
+def test_reward_scale_scales_what_the_learner_sees_and_no_return():
+    plain, scaled = static(), static(reward_scale=0.5)
+    ts = fresh(plain)
+    ts_a, step_a, stats_a = jitted(rollout.env_step, plain)(ts)
+    ts_b, step_b, stats_b = jitted(rollout.env_step, scaled)(fresh(plain))
+    assert float(jnp.sum(step_a.reward)) > 0  # CartPole: 1 per step
+    np.testing.assert_array_equal(step_b.reward, 0.5 * step_a.reward)
+    np.testing.assert_array_equal(ts_b.ep_return, ts_a.ep_return)  # the env's own units
+    assert stats_b.return_sum == stats_a.return_sum
