@@ -221,6 +221,18 @@ SWEEPS = {
             ),
         },
     ),
+    "classic-reward": Sweep(
+        "classic-reward",
+        "Does scaling the learner's rewards (reward_scale=0.1) lift LF on classic control, as it did on CartPole "
+        "(classic-preset/lf-ratio32-t1000-reward0.1)? The committed classic cpu preset for lf, 200k steps, "
+        "2 seeds: the same seeds 0 and 1 as the classic experiment's 3-seed runs of that preset "
+        "(experiments/results/runs/cpu/<task>-lf), which are the comparison.",
+        dict(agent="lf", preset="cpu", total_steps=200_000, num_seeds=2, checkpoint_every=50_000),
+        {
+            "acrobot-lf-reward0.1": dict(env="acrobot", reward_scale=0.1),
+            "cartpole-lf-reward0.1": dict(env="cartpole", reward_scale=0.1),
+        },
+    ),
 }
 
 
