@@ -54,9 +54,14 @@ def bootstrap_ci(x, statistic=iqm, confidence: float = 0.95, n_resamples: int = 
     if a.size < 2 or np.all(a == a[0]):
         v = statistic(a)
         return v, v
+    return _percentile_bootstrap((a,), lambda s, axis: statistic(s, axis=axis), confidence, n_resamples, seed)
+
+
+def _percentile_bootstrap(samples, statistic, confidence: float, n_resamples: int, seed: int) -> tuple[float, float]:
+    """scipy's percentile bootstrap of a vectorised ``statistic(*samples, axis=...)``."""
     res = stats.bootstrap(
-        (a,),
-        lambda s, axis: statistic(s, axis=axis),
+        samples,
+        statistic,
         n_resamples=n_resamples,
         confidence_level=confidence,
         method="percentile",
@@ -88,16 +93,8 @@ def difference(a, b, confidence: float = 0.95, n_resamples: int = 2000, seed: in
     d = float(x.mean() - y.mean())
     if x.size < 2 or y.size < 2 or (np.all(x == x[0]) and np.all(y == y[0])):
         return Difference(d, d, d)
-    res = stats.bootstrap(
-        (x, y),
-        lambda u, v, axis: np.mean(u, axis=axis) - np.mean(v, axis=axis),
-        n_resamples=n_resamples,
-        confidence_level=confidence,
-        method="percentile",
-        vectorized=True,
-        rng=np.random.default_rng(seed),
-    )
-    return Difference(d, float(res.confidence_interval.low), float(res.confidence_interval.high))
+    mean_diff = lambda u, v, axis: np.mean(u, axis=axis) - np.mean(v, axis=axis)  # noqa: E731
+    return Difference(d, *_percentile_bootstrap((x, y), mean_diff, confidence, n_resamples, seed))
 
 
 def aggregate(x, seed: int = 0) -> Aggregate:

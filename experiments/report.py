@@ -110,6 +110,18 @@ def _title(game: str) -> str:
     return LABELS.get(game, game.capitalize())
 
 
+def _save(fig, path: Path, title: str) -> bool:
+    """Title, layout, write (dpi 110) and close a figure; True (it was drawn)."""
+    import matplotlib.pyplot as plt
+
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return True
+
+
 def plot_curves(runs: dict, games, variants, path: Path, title: str) -> bool:
     import matplotlib
 
@@ -149,12 +161,7 @@ def plot_curves(runs: dict, games, variants, path: Path, title: str) -> bool:
         for h, lab in zip(*ax.get_legend_handles_labels(), strict=True):
             legend.setdefault(lab, h)
     axes[0][-1].legend(legend.values(), legend.keys(), fontsize=7, loc="best")
-    fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return True
+    return _save(fig, path, title)
 
 
 def plot_per_cell(runs: dict, games, variant: str, path: Path, title: str) -> bool:
@@ -176,11 +183,7 @@ def plot_per_cell(runs: dict, games, variant: str, path: Path, title: str) -> bo
         ax.set_title(f"{_title(g)} ({variant}, {r.summary['num_seeds']} seeds)")
         ax.grid(alpha=0.3, axis="y")
     axes[0][0].set_ylabel("final return (eps 0.05)")
-    fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return True
+    return _save(fig, path, title)
 
 
 def plot_heads_along(runs: dict, games, variant: str, path: Path, title: str) -> bool:
@@ -213,11 +216,7 @@ def plot_heads_along(runs: dict, games, variant: str, path: Path, title: str) ->
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
     axes[0][0].set_ylabel("eval return (eps 0.05)")
-    fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return True
+    return _save(fig, path, title)
 
 
 # ---------------------------------------------------------------------------

@@ -232,10 +232,14 @@ class Checkpoints(NamedTuple):
     every: int
 
 
+def every_chunks(env_steps: int, trainer: Trainer) -> int:
+    """A period in env steps as a whole number of chunks, at least one; 0 stays 0 (never)."""
+    return max(1, env_steps // trainer.shape.chunk_steps) if env_steps else 0
+
+
 def checkpoints(cfg: Config, trainer: Trainer, pdir: Path) -> Checkpoints:
-    """``checkpoint_every`` (env steps) as a whole number of chunks, at least one."""
-    every = max(1, cfg.checkpoint_every // trainer.shape.chunk_steps) if cfg.checkpoint_every else 0
-    return Checkpoints(pdir, every)
+    """``checkpoint_every`` (env steps) as chunks (:func:`every_chunks`)."""
+    return Checkpoints(pdir, every_chunks(cfg.checkpoint_every, trainer))
 
 
 def save_checkpoint(cfg: Config, pdir: Path, host: TrainState, chunk: int) -> None:
@@ -324,9 +328,8 @@ class Evals:
 
 
 def evals(cfg: Config, trainer: Trainer, writer: Any) -> Evals:
-    """``eval_every`` (env steps) as a whole number of chunks, at least one."""
-    every = max(1, cfg.eval_every // trainer.shape.chunk_steps) if cfg.eval_every else 0
-    return Evals(every, writer)
+    """``eval_every`` (env steps) as chunks (:func:`every_chunks`)."""
+    return Evals(every_chunks(cfg.eval_every, trainer), writer)
 
 
 class Hooks(NamedTuple):

@@ -133,16 +133,16 @@ def cli_hooks(s: driver.Setup, out: Path, pdir: Path, start: int, resume: bool) 
     """The CLI's hooks between chunks: ``metrics.csv`` (and TensorBoard), checkpoints,
     the progress bar, the divergence guard, and a line on stderr after an interrupt."""
     cfg, shape = s.cfg, s.trainer.shape
+    resume_step = start * shape.chunk_steps if resume else None
     tb = None
     if cfg.tensorboard:
-        tb = TensorBoardWriter(out / "tb", s.labels, label_columns(cfg), start * shape.chunk_steps if resume else None)
+        tb = TensorBoardWriter(out / "tb", s.labels, label_columns(cfg), resume_step)
     keep = start * len(s.labels) if resume else None  # resume: the checkpoint's rows, not those written after it
     rows = MetricsWriter(
         pdir / "metrics.csv", s.trainer.agent.num_cells, label_columns(cfg), keep_rows=keep, tensorboard=tb
     )
     evals = None
     if cfg.eval_every:
-        resume_step = start * shape.chunk_steps if resume else None
         writer = EvalWriter(pdir / "evals.csv", label_columns(cfg), s.trainer.head_names, resume_step)
         evals = driver.evals(cfg, s.trainer, writer)
     return driver.Hooks(

@@ -5,21 +5,16 @@ import numpy as np
 import pytest
 
 from lfjax import driver
-from lfjax.config import make_config
+from tests.helpers import tiny_cfg
 
-TINY = dict(
-    env="cartpole",
+TINY = dict(  # on top of tests.helpers.tiny_cfg
     total_steps=3000,
     learning_starts=1000,
-    num_envs=4,
     layers=(16, 8),
     batch_size=16,
     buffer_size=2000,
-    eval_episodes=2,
-    eval_max_steps=50,
     log_interval=1000,
     num_seeds=2,
-    progress=False,
 )
 
 
@@ -39,7 +34,7 @@ class Rows:
 
 @pytest.fixture(scope="module")
 def tiny():
-    return driver.setup(make_config(**TINY))
+    return driver.setup(tiny_cfg(**TINY))
 
 
 def test_drive_calls_the_hooks_per_chunk_and_equals_stepping(tiny):
