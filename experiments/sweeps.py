@@ -233,6 +233,21 @@ SWEEPS = {
             "cartpole-lf-reward0.1": dict(env="cartpole", reward_scale=0.1),
         },
     ),
+    "classic-qscale": Sweep(
+        "classic-qscale",
+        "Does a learned output scale per cell (q_scale=true: Q = exp(s) <w, h>) lift LF and AD on classic "
+        "control? A LayerNorm cell's |Q| is bounded by ~0.8 g W (~51 g at W = 64), under CartPole's values, "
+        "and reward_scale=0.1 helped CartPole but hurt Acrobot (classic-reward). The committed classic cpu "
+        "preset, 200k steps, 2 seeds: the same seeds 0 and 1 as the classic experiment's 3-seed runs "
+        "(experiments/results/runs/cpu/<task>-<agent>), which are the comparison.",
+        dict(preset="cpu", total_steps=200_000, num_seeds=2, checkpoint_every=50_000, q_scale=True),
+        {
+            "cartpole-lf-qscale": dict(env="cartpole", agent="lf"),
+            "acrobot-lf-qscale": dict(env="acrobot", agent="lf"),
+            "cartpole-ad-qscale": dict(env="cartpole", agent="ad"),
+            "acrobot-ad-qscale": dict(env="acrobot", agent="ad"),
+        },
+    ),
 }
 
 

@@ -36,6 +36,12 @@ class CellSpec(NamedTuple):
     # LayerNorm), and the max in the TD target turns that spread into an
     # overestimate that the bootstrap compounds (experiments/FINDINGS.md s.1).
     scaled_q: bool = False
+    # Q = exp(s) <w, h> with s a learned scalar per cell (init 0). A LayerNorm cell's
+    # |Q| <= ||h||_1 ~ 0.8 g W: at W = 64 that is ~51 g, below CartPole's values (~99),
+    # and a cell held at that bound has tanh saturated to sign(h), so no spread is left
+    # for the actions. A log-gain lets Adam (steps ~lr in s) reach a 3x range in
+    # ~4k updates without the LayerNorm gains of every unit having to grow together.
+    q_scale: bool = False
 
 
 # ---------------------------------------------------------------------------
@@ -69,6 +75,8 @@ def init_cell(key: jax.Array, d_in: int, width: int, spec: CellSpec) -> dict:
     if spec.layer_norm:
         p["ln_scale"] = jnp.ones((width,), jnp.float32)
         p["ln_bias"] = jnp.zeros((width,), jnp.float32)
+    if spec.q_scale:
+        p["q_log_scale"] = jnp.zeros((), jnp.float32)
     return p
 
 
@@ -89,6 +97,8 @@ def pad_cell(p: dict, d_in_max: int, w_max: int) -> dict:
     if "ln_scale" in p:
         out["ln_scale"] = jnp.pad(p["ln_scale"], (0, dw))
         out["ln_bias"] = jnp.pad(p["ln_bias"], (0, dw))
+    if "q_log_scale" in p:
+        out["q_log_scale"] = p["q_log_scale"]
     return out
 
 
@@ -104,6 +114,8 @@ def unpad_cell(p: dict, d_in: int, width: int) -> dict:
     if "ln_scale" in p:
         out["ln_scale"] = p["ln_scale"][:width]
         out["ln_bias"] = p["ln_bias"][:width]
+    if "q_log_scale" in p:
+        out["q_log_scale"] = p["q_log_scale"]
     return out
 
 
@@ -165,5 +177,7 @@ def cell_apply(p: dict, u: jax.Array, spec: CellSpec, out_mask: jax.Array | None
     q = (w * mask) @ h
     if spec.scaled_q:
         q = q * jax.lax.rsqrt(jnp.sum(mask))
+    if spec.q_scale:
+        q = q * jnp.exp(p["q_log_scale"])
     chex.assert_shape(q, (spec.num_actions,))
     return h, q

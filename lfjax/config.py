@@ -67,6 +67,7 @@ class Config:
     attention: str = "lf"  # lf: tanh(W_q h); ad: 8-head weights from u
     num_heads: int = 8
     scaled_q: bool = False  # Q = <w, h> / sqrt(W) (lfjax.cells.CellSpec.scaled_q)
+    q_scale: bool = False  # Q = exp(s) <w, h>, s learned per cell (lfjax.cells.CellSpec.q_scale)
     act_on: str = "top"  # which Q acts: the top cell's or the mean of cells
     # vmap: all cells' local gradients in one vmap over the (padded) layer axis;
     # loop: cell by cell at each cell's own widths; fused: loop, with the

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from lfjax.cells import CellSpec, cell_apply, init_cell, pad_cell
+from lfjax.cells import CellSpec, cell_apply, init_cell, pad_cell, unpad_cell
 
 U = jnp.array([1.0, -1.0])
 W_IN = jnp.array([[1.0, 0.0], [0.5, 1.0]])
@@ -86,6 +86,28 @@ def test_scaled_q_hand_values():
     h, q = cell_apply(lf_params(), U, CellSpec(num_actions=2, attention="lf", scaled_q=True))
     np.testing.assert_allclose(h, [0.5, 0.0], atol=1e-7)
     np.testing.assert_allclose(q, np.array([0.2310585786, 0.0498339973]) / np.sqrt(2.0), atol=1e-6)
+
+
+@pytest.mark.parametrize("attention", ["lf", "ad"])
+def test_q_scale_multiplies_by_exp_of_its_parameter_padded_or_not(attention):
+    d_in, w = 5, 4
+    spec = CellSpec(num_actions=3, attention=attention, layer_norm=True, num_heads=2, q_scale=True)
+    p = init_cell(jax.random.key(3), d_in, w, spec)
+    assert p["q_log_scale"].shape == () and float(p["q_log_scale"]) == 0.0  # a fresh cell: unchanged Q
+    p = jax.tree.map(lambda x: x + 0.1, p)
+    p["q_log_scale"] = jnp.log(jnp.float32(3.0))
+    u = jax.random.normal(jax.random.key(4), (d_in,))
+    _, q = cell_apply(p, u, spec)
+    plain = {k: v for k, v in p.items() if k != "q_log_scale"}
+    _, q_plain = cell_apply(plain, u, spec._replace(q_scale=False))
+    np.testing.assert_allclose(q, 3.0 * q_plain, rtol=1e-5)
+    pp = pad_cell(p, 9, 7)
+    assert unpad_cell(pp, d_in, w).keys() == p.keys()
+    _, qp = cell_apply(pp, jnp.pad(u, (0, 4)), spec, jnp.array([1.0] * w + [0.0] * 3))
+    np.testing.assert_allclose(qp, q, rtol=1e-5, atol=1e-6)
+    # d Q_a / d s = Q_a: the scale learns from the cell's own TD error like any weight
+    g = jax.grad(lambda s: cell_apply(dict(p, q_log_scale=s), u, spec)[1][0])(p["q_log_scale"])
+    np.testing.assert_allclose(g, q[0], rtol=1e-5)
 
 
 @pytest.mark.parametrize("attention", ["lf", "ad"])

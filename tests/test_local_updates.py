@@ -13,7 +13,7 @@ from tests.helpers import random_batch, tiny_cfg
 
 CASES = [
     dict(agent="lf", context="stored"),
-    dict(agent="lf", context="burn_in", context_len=3, double_q=True),
+    dict(agent="lf", context="burn_in", context_len=3, double_q=True, q_scale=True),
     dict(agent="ad", context="stored", loss="huber"),
     dict(agent="ad", context="burn_in", context_len=3),
 ]
@@ -47,7 +47,7 @@ def test_no_gradient_crosses_cells(case):
                     assert np.all(block == 0.0), f"d loss_{l} / d {name}[{k}] is not exactly zero"
         # every cell does learn from its own loss
         for l in range(L):
-            if name in ("w_in", "w_q", "w_z1"):
+            if name in ("w_in", "w_q", "w_z1", "q_log_scale"):
                 assert np.any(np.asarray(j[l, l]) != 0.0), f"d loss_{l} / d {name}[{l}] is all zero"
 
     # the vmapped local gradients are exactly the diagonal blocks

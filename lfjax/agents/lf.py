@@ -57,6 +57,7 @@ def net_spec(cfg, obs_dim: int, num_actions: int) -> NetSpec:
             layer_norm=cfg.layer_norm,
             num_heads=cfg.num_heads,
             scaled_q=cfg.scaled_q,
+            q_scale=cfg.q_scale,
         ),
         forward=cfg.forward_connections,
         input_skip=cfg.input_skip,
