@@ -248,6 +248,22 @@ SWEEPS = {
             "acrobot-ad-qscale": dict(env="acrobot", agent="ad"),
         },
     ),
+    "classic-context": Sweep(
+        "classic-context",
+        "Does the forward-in-time context cost LF on classic control, where the observation is the whole "
+        "state? The classic cpu preset stores the acting-time context h_{t-1} in the replay (stale once the "
+        "cells have moved); the AD reference re-runs the network over the 10 steps before each sampled one "
+        "(context=burn_in), and the paper's ablation drops the connections (forward_connections=false). "
+        "lf, 200k steps, 2 seeds: seeds 0 and 1 of the classic experiment's runs "
+        "(experiments/results/runs/cpu/<task>-lf) are the comparison.",
+        dict(agent="lf", preset="cpu", total_steps=200_000, num_seeds=2, checkpoint_every=50_000),
+        {
+            "cartpole-lf-noforward": dict(env="cartpole", forward_connections=False),
+            "acrobot-lf-noforward": dict(env="acrobot", forward_connections=False),
+            "cartpole-lf-burnin": dict(env="cartpole", context="burn_in", context_len=10),
+            "acrobot-lf-burnin": dict(env="acrobot", context="burn_in", context_len=10),
+        },
+    ),
 }
 
 
