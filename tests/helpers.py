@@ -1,4 +1,8 @@
-"""Shared test fixtures: tiny configs and random sampled batches."""
+"""Shared test fixtures: tiny configs, random sampled batches, CLI runs in subprocesses."""
+
+import os
+import subprocess
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -36,3 +40,26 @@ def random_batch(key, b, s, obs_dim, num_actions, ctx_shape=None):
         is_first=jax.random.bernoulli(ks[5], 0.2, (b, s)),
         context=None if ctx_shape is None else jnp.abs(jax.random.normal(ks[5], (b, s, *ctx_shape))),
     )
+
+
+# ---- CLI runs in subprocesses (the device count is fixed when XLA starts) ----
+
+
+def cli_env(devices=None, **extra):
+    env = dict(os.environ, JAX_PLATFORMS="cpu", **extra)
+    env.pop("XLA_FLAGS", None)  # also the suite's -O0 (conftest): these check float order as users compile
+    if devices:
+        env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
+    return env
+
+
+def cli_train(args, env, timeout=600):
+    return subprocess.Popen(
+        [sys.executable, "-m", "lfjax.train", *args], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
+
+
+def cli_check(proc, timeout=600):
+    out, err = proc.communicate(timeout=timeout)
+    assert proc.returncode == 0, err[-3000:]
+    return out

@@ -3,11 +3,8 @@ over forced host devices and over two processes on loopback."""
 
 import csv
 import json
-import os
 import re
 import socket
-import subprocess
-import sys
 
 import jax
 import numpy as np
@@ -16,7 +13,7 @@ import pytest
 from lfjax.config import ConfigError, make_config, parse_overrides
 from lfjax.hyper import from_config, run_grid
 from lfjax.train import make_train, seed_keys
-from tests.helpers import tiny_cfg
+from tests.helpers import cli_check, cli_env, cli_train, tiny_cfg
 
 # ---------------------------------------------------------------------------
 # Parsing and the grid
@@ -117,26 +114,6 @@ TINY = [
 GRID = ["sweep.lr=[1e-3,3e-3]", "sweep.gamma=[0.9,0.99]", "num_seeds=4"]  # 2x2 grid x 4 seeds = 16 runs
 
 
-def _env(devices=None, **extra):
-    env = dict(os.environ, JAX_PLATFORMS="cpu", **extra)
-    env.pop("XLA_FLAGS", None)  # also the suite's -O0 (conftest): these check float order as users compile
-    if devices:
-        env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
-    return env
-
-
-def _train(args, env, timeout=600):
-    return subprocess.Popen(
-        [sys.executable, "-m", "lfjax.train", *args], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
-    )
-
-
-def _check(proc, timeout=600):
-    out, err = proc.communicate(timeout=timeout)
-    assert proc.returncode == 0, err[-3000:]
-    return out
-
-
 def _result(d):
     s = json.loads((d / "summary.json").read_text())
     with open(d / "metrics.csv") as f:
@@ -169,13 +146,13 @@ def assert_same_result(a, b):
 @pytest.fixture(scope="module")
 def one_device(tmp_path_factory):
     d = tmp_path_factory.mktemp("one") / "run"
-    _check(_train([*TINY, *GRID, f"out={d}"], _env()))
+    cli_check(cli_train([*TINY, *GRID, f"out={d}"], cli_env()))
     return d
 
 
 def test_grid_on_four_forced_devices_equals_one_device(one_device, tmp_path):
     d = tmp_path / "four"
-    out = _check(_train([*TINY, *GRID, f"out={d}"], _env(devices=4)))
+    out = cli_check(cli_train([*TINY, *GRID, f"out={d}"], cli_env(devices=4)))
     assert "16 runs (4 grid points x 4 seeds) on 4 device(s)" in out
     assert_same_result(d, one_device)
     s = json.loads((d / "summary.json").read_text())
@@ -185,10 +162,10 @@ def test_grid_on_four_forced_devices_equals_one_device(one_device, tmp_path):
 def test_runs_that_do_not_divide_the_devices_are_padded_and_dropped(tmp_path):
     args = [*TINY, "num_seeds=3"]
     procs = [
-        _train([*args, f"out={tmp_path / 'four'}"], _env(devices=4)),
-        _train([*args, f"out={tmp_path / 'one'}", "devices=1"], _env(devices=4)),
+        cli_train([*args, f"out={tmp_path / 'four'}"], cli_env(devices=4)),
+        cli_train([*args, f"out={tmp_path / 'one'}", "devices=1"], cli_env(devices=4)),
     ]
-    outs = [_check(p) for p in procs]
+    outs = [cli_check(p) for p in procs]
     assert "padded to 4" in outs[0]
     assert_same_result(tmp_path / "four", tmp_path / "one")
     assert len(json.loads((tmp_path / "four" / "summary.json").read_text())["final_return"]) == 3
@@ -204,9 +181,9 @@ def test_two_processes_on_loopback_equal_one_device(one_device, tmp_path):
     d = tmp_path / "mp"
     port = _free_port()
     procs = [
-        _train(
+        cli_train(
             [*TINY, *GRID, f"out={d}"],
-            _env(
+            cli_env(
                 devices=2,
                 LFJAX_COORDINATOR=f"127.0.0.1:{port}",
                 LFJAX_NUM_PROCESSES="2",
@@ -215,7 +192,7 @@ def test_two_processes_on_loopback_equal_one_device(one_device, tmp_path):
         )
         for i in range(2)
     ]
-    outs = [_check(p) for p in procs]
+    outs = [cli_check(p) for p in procs]
     assert "merged 2 shards" in outs[0]
     for i in range(2):  # each process wrote its own shard: its 8 runs
         assert len(json.loads((d / f"process-{i}" / "summary.json").read_text())["final_return"]) == 8
@@ -228,44 +205,7 @@ def test_two_processes_on_loopback_equal_one_device(one_device, tmp_path):
 
 
 def test_partial_multiprocess_env_is_an_error(tmp_path):
-    p = _train([*TINY, f"out={tmp_path}"], _env(LFJAX_COORDINATOR="127.0.0.1:1"))
+    p = cli_train([*TINY, f"out={tmp_path}"], cli_env(LFJAX_COORDINATOR="127.0.0.1:1"))
     _, err = p.communicate(timeout=120)
     assert p.returncode == 2
     assert err.strip().splitlines()[-1].startswith("error: multi-process launch needs all of LFJAX_COORDINATOR")
-
-
-# What sharding guarantees (README, Sweeps, devices and hosts): on one machine, the same
-# device count gives the same numbers bit for bit, however long the run. Another device
-# count is another compiled program (a mesh of 4 is partitioned, a mesh of 1 is not) whose
-# float rounding differs from the first update on, even at one run per device, so there
-# only the distribution is shared. Checked at 10k steps of Breakout with LayerNorm, where
-# rounding has had time to flip actions (the issue saw a flip by step 3.6k).
-LONG = [
-    "env=breakout",
-    "total_steps=10000",
-    "num_seeds=4",
-    "seed=3",
-    "layers=[16,8,8]",
-    "num_envs=4",
-    "batch_size=16",
-    "buffer_size=4000",
-    "learning_starts=500",
-    "eval_episodes=2",
-    "eval_max_steps=200",
-    "checkpoint_every=0",
-    "progress=false",
-]
-
-
-def test_the_same_device_count_repeats_a_long_sharded_run_bit_for_bit(tmp_path):
-    dirs = [tmp_path / "a", tmp_path / "b"]
-    procs = [_train([*LONG, f"out={d}"], _env(devices=4)) for d in dirs]
-    for p in procs:
-        assert "on 4 device(s)" in _check(p)
-    a, b = ((d / "metrics.csv").read_bytes() for d in dirs)
-    assert a == b and len(a.splitlines()) > 100
-    pa, pb = ((d / "checkpoint" / "params.msgpack").read_bytes() for d in dirs)
-    assert pa == pb
-    sa, sb = (json.loads((d / "summary.json").read_text()) for d in dirs)
-    for k in ("train_return", "final_return", "greedy_return", "eval_return_per_head"):
-        assert sa[k] == sb[k], k
