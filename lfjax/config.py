@@ -287,13 +287,19 @@ _CLASSIC = dict(
     act_on="mean",  # as on MinAtar (see _CPU_LF)
     layer_update="fused",
 )
+# The cells' context by burn-in, as the AD reference: re-run the network over the 10
+# steps before each sampled one. The stored acting-time context, stale after ~12k
+# updates in a 50k replay, kept LF at 182 / 107 on CartPole (seeds 0, 1, 200k); burn-in
+# gave 500 / 500 there, and dropping the forward connections 459 / 492
+# (`experiments.sweeps classic-context`, FINDINGS.md section 3).
+_CLASSIC_CONTEXT = dict(context="burn_in", context_len=10)
 _CPU_CLASSIC: dict[str, dict] = {
     # Unscaled Q here: CartPole's values reach ~100, which a scaled cell (|Q| ~ sqrt(W) at
     # unit LayerNorm scale) must grow its scale for; 2 seeds, 200k: training return 202.9
     # scaled against 212.2 unscaled, lower at 50k-150k (`experiments.sweeps classic-preset`).
-    "lf": dict(_CLASSIC, layer_norm=True, scaled_q=False),
+    "lf": dict(_CLASSIC, **_CLASSIC_CONTEXT, layer_norm=True, scaled_q=False),
     # AD keeps its own cell (LayerNorm on) and, as on MinAtar, narrower cells
-    "ad": dict(_CLASSIC, layers=(64, 48, 48), layer_update="loop"),
+    "ad": dict(_CLASSIC, **_CLASSIC_CONTEXT, layers=(64, 48, 48), layer_update="loop"),
     "dqn": dict(_CLASSIC),
     "dqn_minatar": {},  # needs an image: refused on classic control
 }
