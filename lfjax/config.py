@@ -289,9 +289,9 @@ _CLASSIC = dict(
 )
 # The cells' context by burn-in, as the AD reference: re-run the network over the 10
 # steps before each sampled one. The stored acting-time context, stale after ~12k
-# updates in a 50k replay, kept LF at 182 / 107 on CartPole (seeds 0, 1, 200k); burn-in
-# gave 500 / 500 there, and dropping the forward connections 459 / 492
-# (`experiments.sweeps classic-context`, FINDINGS.md section 3).
+# updates in a 50k replay, kept LF at 182 / 107 on CartPole (seeds 0, 1, 200k, training
+# return); burn-in gave 307 / 494 there (eval 470 against 269 / 194) and -98 / -191 on
+# Acrobot (against -112 / -137): `experiments.sweeps classic-context`, FINDINGS.md s. 3.
 _CLASSIC_CONTEXT = dict(context="burn_in", context_len=10)
 _CPU_CLASSIC: dict[str, dict] = {
     # Unscaled Q here: CartPole's values reach ~100, which a scaled cell (|Q| ~ sqrt(W) at
