@@ -100,3 +100,17 @@ def test_anchors_are_found_or_skipped_with_a_reason(tmp_path):
         (tmp_path / f).write_text("")
     found, why = anchors.find({"LFJAX_ANCHORS": str(tmp_path), "LFJAX_ANCHOR_TIMERS": str(tmp_path)})
     assert found is not None and why == "" and found.ad_src == tmp_path / "ad-paper"
+
+
+def test_profile_update_reads_the_ops_back():
+    # The profiler's trace holds one event per executed op: a tiny LF update has
+    # its cells' matmuls (dot_general) among them, and every op is counted per update.
+    from benchmarks.profile_update import profile, report
+    from lfjax.config import make_config
+
+    cfg = make_config(agent="lf", layers=(16, 8), batch_size=8, layer_update="fused")
+    res = profile(cfg, "breakout", n=2, calls=1)
+    assert res["per"] == 2 and sum(res["count"].values()) > 0
+    assert any(name.endswith("dot_general") for name in res["names"].values())
+    md = report(res, top=5)
+    assert "ops per update" in md and "| kind | ops per update | ms per update |" in md
