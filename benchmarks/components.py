@@ -24,7 +24,7 @@ from lfjax import envs
 from lfjax.agents import lf, make_agent
 from lfjax.agents.dqn import matched_widths
 from lfjax.config import make_config
-from lfjax.network import network_step
+from lfjax.kernels.network import network_step
 
 SCAN = 10  # whole updates are timed SCAN at a time inside a scan, as in training
 

@@ -41,8 +41,8 @@ def _compare(a: dict, b: dict) -> dict:
 
 
 def _run_states(devices: int, seeds: int, chunks: int) -> tuple[dict, dict]:
-    from lfjax import driver
     from lfjax.config import make_config
+    from lfjax.drivers import driver
 
     cfg = make_config(env="breakout", preset="cpu", num_seeds=seeds, seed=3, progress=False, devices=devices)
     s = driver.setup(cfg)
@@ -57,11 +57,11 @@ def _update_alone(devices: int) -> dict:
     import jax
     import jax.numpy as jnp
 
-    from lfjax import sharding
     from lfjax.agents import lf
     from lfjax.config import make_config
-    from lfjax.network import init_network
-    from lfjax.replay import Transition
+    from lfjax.drivers import sharding
+    from lfjax.kernels.network import init_network
+    from lfjax.kernels.replay import Transition
 
     cfg = make_config(env="breakout", preset="cpu")
     spec = lf.net_spec(cfg, 400, 3)

@@ -5,7 +5,7 @@
 A ``lax.scan`` carries a [2000, 4, 400] uint8 buffer (3.2 MB, a small replay's
 ``obs`` leaf); each step writes one slot and reads 32 random rows, in one of
 three orders. For each: how many whole-buffer copies the optimised HLO holds
-and the time per step. Why it matters: the replay (lfjax/replay.py) must not be
+and the time per step. Why it matters: the replay (lfjax/kernels/replay.py) must not be
 copied per block; see benchmarks/NOTES.md.
 """
 

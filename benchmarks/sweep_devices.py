@@ -46,7 +46,7 @@ def config(quick: bool, devices: int):
 def measure(quick: bool, devices: int, chunks: int) -> dict:
     import jax
 
-    from lfjax import driver
+    from lfjax.drivers import driver
 
     cfg = config(quick, devices)
     s = driver.setup(cfg)

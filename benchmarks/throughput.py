@@ -26,12 +26,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from benchmarks import anchors
-from lfjax import driver, envs
-from lfjax.accounting import accounting
+from lfjax import envs
 from lfjax.agents import lf as lf_mod
 from lfjax.agents import make_agent
+from lfjax.agents.accounting import accounting
 from lfjax.config import make_config
-from lfjax.replay import Transition
+from lfjax.drivers import driver
+from lfjax.kernels.replay import Transition
 
 
 def timeit(fn, *args, repeats=5, inner=1):
@@ -176,7 +177,7 @@ def bench_vmap_vs_loop(layers, spec, repeats, batch=256):
 
 
 def train_timer(cfg, donate=True):
-    """A compiled, warmed-up run, driven as the CLI drives it (:mod:`lfjax.driver`):
+    """A compiled, warmed-up run, driven as the CLI drives it (:mod:`lfjax.drivers.driver`):
     ``(row, time_chunk)``, where ``time_chunk()`` runs the next train chunk and
     returns its env steps per second (all runs)."""
     s = driver.setup(cfg, donate=donate)

@@ -194,7 +194,7 @@ def matched_single_width(cfg) -> int:
     """The width W of one cell whose parameter count is nearest the stack ``cfg.layers``'s
     (same agent, same cell wiring, same env): the single-cell ablation then tests depth
     at equal capacity, not a smaller net. The smaller W on a tie."""
-    from lfjax.accounting import lf_accounting
+    from lfjax.agents.accounting import lf_accounting
     from lfjax.config import make_config
     from lfjax.envs import make_env
 

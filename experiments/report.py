@@ -81,7 +81,7 @@ def load_run(path: Path, budget: str, game: str, variant: str) -> RunRecord | No
     if (path / "summary.json").is_file():
         rec.summary = json.loads((path / "summary.json").read_text())
     if (path / "evals.csv").is_file():
-        from lfjax.store import read_evals
+        from lfjax.io.store import read_evals
 
         rec.evals = read_evals(path / "evals.csv")
     if (path / "diverged.json").is_file():

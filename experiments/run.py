@@ -61,7 +61,7 @@ def run_status(out: Path) -> str:
 
 def _record_sitting(out: Path, started: float, from_step: int | None, finished: bool) -> None:
     """``from_step``: where the sitting resumed (lfjax.run's summary); None if it did not finish."""
-    from lfjax.store import atomic_write_text
+    from lfjax.io.store import atomic_write_text
 
     path = out / "sittings.json"
     sittings = json.loads(path.read_text()) if path.is_file() else []
@@ -73,7 +73,7 @@ def run_one(spec: RunSpec, root: Path, progress: bool = True) -> dict:
     """Train one (game, variant) unless already done; resume if interrupted before."""
     from lfjax import run as lfrun
     from lfjax.config import make_config
-    from lfjax.store import atomic_write_text
+    from lfjax.io.store import atomic_write_text
 
     out = run_dir(root, spec)
     cfg = make_config(run_overrides(spec), out=str(out), overwrite=True, progress=progress)

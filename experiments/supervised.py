@@ -3,7 +3,7 @@
 Supervised Local-Forward (issue 17): LF cells, AD cells and a backprop MLP of
 matched parameters, each at a few sizes, on digits always and on MNIST and
 CIFAR-10 when their files are in ``--data-dir`` (default ``data/``; the
-loaders of :mod:`lfjax.data` say which files they expect). Every run is one
+loaders of :mod:`lfjax.io.data` say which files they expect). Every run is one
 ``lfjax.classify`` run (seeds vmapped); its outputs go to
 ``experiments/results/supervised/<data>-<model>-<size>/``, the table of all
 of them to ``results.csv`` / ``results.json`` there and to
@@ -90,7 +90,7 @@ SEEDS = {"digits": 3, "mnist": 1, "cifar10": 1}
 
 def mnist_from_pkl(pkl_gz: Path, out_dir: Path) -> Path:
     """The MNIST IDX files from a ``mnist.pkl.gz`` ((train, valid, test) of (x float32 = bytes/256, y))."""
-    from lfjax.data import DataError, _NumpyOnlyUnpickler, write_idx
+    from lfjax.io.data import DataError, _NumpyOnlyUnpickler, write_idx
 
     try:
         with gzip.open(pkl_gz) as f:
@@ -117,7 +117,7 @@ def mnist_from_pkl(pkl_gz: Path, out_dir: Path) -> Path:
 
 def available(data_dir: Path) -> dict[str, str]:
     """data set -> '' if its files are there, else the loader's message."""
-    from lfjax.data import DataError, load_cifar10, load_mnist
+    from lfjax.io.data import DataError, load_cifar10, load_mnist
 
     status = {"digits": ""}
     for name, loader in (("mnist", load_mnist), ("cifar10", load_cifar10)):
@@ -149,7 +149,7 @@ def run_configs(data: str, data_dir: Path, quick: bool) -> list[tuple[str, str, 
 
 def run_one(size: str, model: str, over: dict, data_cache: dict, results: Path) -> dict:
     from lfjax.classify import make_classify_config, run
-    from lfjax.data import load_dataset
+    from lfjax.io.data import load_dataset
 
     cfg = make_classify_config(over)
     name = f"{cfg.data}-{model}-{size}"

@@ -279,7 +279,7 @@ def run_one(sweep: Sweep, run: str) -> str:
     """Train one run unless it is done or diverged; returns its status afterwards."""
     from lfjax import run as lfrun
     from lfjax.config import make_config
-    from lfjax.store import atomic_write_text
+    from lfjax.io.store import atomic_write_text
 
     out = run_dir(sweep.name, run)
     if (out / "summary.json").is_file():
@@ -310,7 +310,7 @@ def run_one(sweep: Sweep, run: str) -> str:
 def _curve(out: Path, num_seeds: int, points: tuple[int, ...]) -> list[str]:
     """Training return at each of ``points`` (env steps): the mean over seeds of the episodes
     that ended in the 5% of the run's steps before it."""
-    from lfjax.store import read_metrics
+    from lfjax.io.store import read_metrics
     from lfjax.train import tail_return
 
     if not (out / "metrics.csv").is_file():
@@ -355,7 +355,7 @@ def sweep_section(sweep: Sweep) -> list[str]:
         if (out / "summary.json").is_file():
             s = json.loads((out / "summary.json").read_text())
             status = "done"
-            from lfjax.store import train_returns
+            from lfjax.io.store import train_returns
 
             # runs started before summary.json had it: the same numbers from metrics.csv
             per_seed = s.get("train_return") or train_returns(out / "metrics.csv", n)
@@ -378,7 +378,7 @@ def sweep_section(sweep: Sweep) -> list[str]:
 def _last_q(out: Path, num_seeds: int) -> str:
     """Mean over seeds of each cell's mean Q of the taken actions in the last metrics row: a
     value far above any return the run reached is an overestimate compounding."""
-    from lfjax.store import read_metrics
+    from lfjax.io.store import read_metrics
 
     try:
         m = read_metrics(out / "metrics.csv", num_seeds)

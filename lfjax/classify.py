@@ -1,6 +1,6 @@
 """Supervised Local-Forward: ``python -m lfjax.classify data=digits|mnist|cifar10 ...``.
 
-The RL cells of :mod:`lfjax.cells`, stacked and trained exactly as in
+The RL cells of :mod:`lfjax.kernels.cells`, stacked and trained exactly as in
 :mod:`lfjax.agents.lf`, on a classification task instead of a TD target:
 
 - **Scores.** A cell scores the K classes as an LF cell scores actions:
@@ -9,7 +9,7 @@ The RL cells of :mod:`lfjax.cells`, stacked and trained exactly as in
 - **Local losses.** Cell l's loss is a function of its scores only; its
   inputs (the activations of the cell below, of the cell above at the
   previous presentation, and its own) enter through ``stop_gradient``
-  (:func:`lfjax.network.cell_input`), so no error crosses cells. All L
+  (:func:`lfjax.kernels.network.cell_input`), so no error crosses cells. All L
   gradients come from one ``jax.vmap(jax.value_and_grad(cell_loss))`` over
   the padded layer axis (``layer_update=vmap``), or cell by cell at each
   cell's own widths (``loop``; same numbers), and the optimiser is vmapped
@@ -74,7 +74,6 @@ import numpy as np
 import optax
 
 from lfjax import config
-from lfjax.cells import CellSpec, cell_apply, pad_cell
 from lfjax.config import (
     ConfigError,
     _check,
@@ -83,8 +82,9 @@ from lfjax.config import (
     _parse_int,
     _parse_int_tuple,
 )
-from lfjax.data import DATASETS, Dataset, load_dataset
-from lfjax.network import Context, NetSpec, cells_of, init_network, network_step, out_masks, zero_context
+from lfjax.io.data import DATASETS, Dataset, load_dataset
+from lfjax.kernels.cells import CellSpec, cell_apply, pad_cell
+from lfjax.kernels.network import Context, NetSpec, cells_of, init_network, network_step, out_masks, zero_context
 
 MODELS = ("lf", "ad", "backprop")
 CHOICES = {
@@ -258,7 +258,7 @@ def _accuracy(q: jax.Array, y: jax.Array) -> jax.Array:
 
 def present(params, spec: NetSpec, x: jax.Array, presentations: int):
     """Show one image ``x [D]`` ``presentations`` times; the last presentation's
-    :class:`~lfjax.network.StepOut` (h, q ``[L, K]``, every cell's input u)."""
+    :class:`~lfjax.kernels.network.StepOut` (h, q ``[L, K]``, every cell's input u)."""
     ctx = zero_context(spec)
     for _ in range(presentations - 1):
         # the context is a constant, as a stored or burned-in context in RL
@@ -515,7 +515,7 @@ def run(cfg: ClassifyConfig, out: Path, data: Dataset | None = None) -> dict:
     from flax import serialization
     from tqdm import tqdm
 
-    from lfjax.store import atomic_write_text
+    from lfjax.io.store import atomic_write_text
 
     t_start = time.time()
     data = load_dataset(cfg.data, cfg.data_dir) if data is None else data

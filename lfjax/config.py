@@ -66,8 +66,8 @@ class Config:
     layer_norm: bool = False  # h = LayerNorm(relu(W u + b)): AD turns it on; also the MLP DQN's hidden layers
     attention: str = "lf"  # lf: tanh(W_q h); ad: 8-head weights from u
     num_heads: int = 8
-    scaled_q: bool = False  # Q = <w, h> / sqrt(W) (lfjax.cells.CellSpec.scaled_q)
-    q_scale: bool = False  # Q = exp(s) <w, h>, s learned per cell (lfjax.cells.CellSpec.q_scale)
+    scaled_q: bool = False  # Q = <w, h> / sqrt(W) (lfjax.kernels.cells.CellSpec.scaled_q)
+    q_scale: bool = False  # Q = exp(s) <w, h>, s learned per cell (lfjax.kernels.cells.CellSpec.q_scale)
     act_on: str = "top"  # which Q acts: the top cell's or the mean of cells
     # vmap: all cells' local gradients in one vmap over the (padded) layer axis;
     # loop: cell by cell at each cell's own widths; fused: loop, with the
@@ -98,7 +98,7 @@ class Config:
     eps_fraction: float = 0.1  # of total_steps, linear decay
     context: str = "stored"  # how a sampled transition gets h_{t-1}
     context_len: int = 10  # burn-in steps when context=burn_in
-    # ---- learner (lfjax.pqn) ----------------------------------------------
+    # ---- learner (lfjax.learners.pqn) -------------------------------------
     # replay: the replay buffer and target network above; pqn: no replay, no target
     # network: num_envs envs step rollout_steps steps, every cell's Q(lambda) targets
     # from its own Q-values, then num_epochs x num_minibatches updates (PQN)
@@ -121,10 +121,10 @@ class Config:
     eval_every: int = 0
     log_interval: int = 0  # env steps per metrics row; 0: total_steps/100
     progress: bool = True
-    tensorboard: bool = False  # also every metrics row as scalars in out/tb/ (lfjax.tb; extra [tensorboard])
+    tensorboard: bool = False  # also every metrics row as scalars in out/tb/ (lfjax.io.tb; extra [tensorboard])
     checkpoint_every: int = 0  # env steps; 0: only the final checkpoint
     resume: str = ""
-    # ---- sweeps and devices (lfjax.hyper, lfjax.sharding) -----------------
+    # ---- sweeps and devices (lfjax.hyper, lfjax.drivers.sharding) ---------
     # ((name, (v1, v2, ...)), ...): the grid of traced settings; CLI: sweep.lr=[1e-4,3e-4]
     sweep: tuple[tuple[str, tuple[float, ...]], ...] = ()
     devices: int = 0  # devices the runs are sharded over: 0 = all visible (all hosts' under jax.distributed)

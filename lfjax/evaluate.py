@@ -35,8 +35,8 @@ def main(argv: list[str] | None = None) -> int:
         import jax
         import numpy as np
 
-        from lfjax.policy import load_params
-        from lfjax.trainer import make_trainer
+        from lfjax.io.policy import load_params
+        from lfjax.learners.trainer import make_trainer
 
         cfg, _, params = load_params(args["out"])
         if args.get("video", False) and cfg.env.startswith("gymnasium:"):
@@ -101,7 +101,7 @@ def write_gif(out_dir, trainer, params, epsilon, seed, max_steps: int = 2000):
     import jax
     from PIL import Image
 
-    from lfjax.policy import Policy
+    from lfjax.io.policy import Policy
 
     env = trainer.env
     pi = Policy(trainer, params)

@@ -290,7 +290,7 @@ def save_host_envs(ck_dir: Path, chunk: int, handles) -> None:
     payload = {"chunk": chunk, "envs": None if why else blob, "next": _NEXT[0], "why_not": why}
     Path(ck_dir).mkdir(exist_ok=True)
     path = host_file(ck_dir, chunk)
-    tmp = path.with_name(path.name + ".tmp")  # as lfjax.store writes: aside, then renamed
+    tmp = path.with_name(path.name + ".tmp")  # as lfjax.io.store writes: aside, then renamed
     with open(tmp, "wb") as f:
         pickle.dump(payload, f)
         f.flush()

@@ -32,7 +32,7 @@ def missing_shards(out: Path, num_processes: int) -> list[int]:
 def merge(out: Path) -> dict:
     from flax import serialization
 
-    from lfjax.store import _atomic_write_bytes, _mean, atomic_write_text, summarize_grid
+    from lfjax.io.store import _atomic_write_bytes, _mean, atomic_write_text, summarize_grid
 
     out = Path(out)
     shards = shard_dirs(out)

@@ -1,7 +1,7 @@
 """The command line: ``python -m lfjax.train key=value ...``.
 
 The edge of a run: parses and validates once, prepares the output folder, has
-:mod:`lfjax.driver` drive the chunks (``jit(shard_map(vmap(chunk)))`` over the
+:mod:`lfjax.drivers.driver` drive the chunks (``jit(shard_map(vmap(chunk)))`` over the
 runs, one call per chunk) with the CLI's hooks between them (progress, metrics
 rows, checkpoints, the divergence guard, what an interrupt prints), then
 evaluates, writes the summary, prints and returns the exit code. The numbers
@@ -22,17 +22,17 @@ from typing import NamedTuple
 import jax
 import numpy as np
 
-from lfjax import driver
-from lfjax.accounting import accounting, lf_accounting
 from lfjax.agents import make_agent
+from lfjax.agents.accounting import accounting, lf_accounting
 from lfjax.config import Config, ConfigError, make_config, parse_overrides, run_shape
-from lfjax.driver import check_finite
+from lfjax.drivers import driver
+from lfjax.drivers.driver import check_finite
+from lfjax.drivers.sharding import initialize_from_env
 from lfjax.envs import make_env
 from lfjax.errors import Diverged
+from lfjax.io.store import EvalWriter, MetricsWriter, _mean, atomic_write_text, summarize_grid, train_returns
+from lfjax.io.tb import TensorBoardWriter, summary_writer_class
 from lfjax.merge import merge, missing_shards
-from lfjax.sharding import initialize_from_env
-from lfjax.store import EvalWriter, MetricsWriter, _mean, atomic_write_text, summarize_grid, train_returns
-from lfjax.tb import TensorBoardWriter, summary_writer_class
 
 USAGE = """usage: python -m lfjax.train [key=value ...]
 

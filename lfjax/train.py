@@ -1,7 +1,7 @@
 """``python -m lfjax.train key=value ...``, and the trainer under its documented name.
 
 ``from lfjax.train import make_train, make_trainer, seed_keys, ...`` gives the
-names of :mod:`lfjax.trainer`; run as a module this is the command line
+names of :mod:`lfjax.learners.trainer`; run as a module this is the command line
 (:func:`lfjax.run.run_cli`). The trainer lives apart so that the CLI imports it
 and it imports nothing of the CLI.
 """
@@ -14,7 +14,7 @@ if __name__ == "__main__":
     # A multi-process launch must reach jax.distributed.initialize before
     # anything touches the XLA backend, and importing gymnax (envs) does.
     from lfjax.config import ConfigError
-    from lfjax.sharding import initialize_from_env
+    from lfjax.drivers.sharding import initialize_from_env
 
     try:
         initialize_from_env()
@@ -22,7 +22,7 @@ if __name__ == "__main__":
         print(f"error: {e}", file=sys.stderr)
         sys.exit(2)
 
-from lfjax.trainer import (
+from lfjax.learners.trainer import (
     TRAIN_RETURN_FRACTION,
     ChunkMetrics,
     EvalResult,

@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 
 from lfjax.config import make_config
-from lfjax.replay import Transition
+from lfjax.kernels.replay import Transition
 
 
 def tiny_cfg(**kw):

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 from lfjax import envs
-from lfjax.accounting import accounting
 from lfjax.agents import lf, make_agent
+from lfjax.agents.accounting import accounting
 from lfjax.config import make_config
-from lfjax.network import Context, init_network, network_step
+from lfjax.kernels.network import Context, init_network, network_step
 from lfjax.train import epsilon_greedy, make_train, policy_heads
 from tests.helpers import random_batch, tiny_cfg
 

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from lfjax.cells import CellSpec, cell_apply, init_cell, pad_cell, unpad_cell
+from lfjax.kernels.cells import CellSpec, cell_apply, init_cell, pad_cell, unpad_cell
 
 U = jnp.array([1.0, -1.0])
 W_IN = jnp.array([[1.0, 0.0], [0.5, 1.0]])
@@ -173,7 +173,7 @@ def test_forward_in_time_loop_is_bounded_only_with_layer_norm(layer_norm):
     time; with unnormalised relu activations its gain compounds over an episode.
     LayerNorm (scale 1, bias 0) bounds every cell's ||h_t^l|| by sqrt(W_l) at every
     step, whatever the weights; without it, weights of gain > 1 grow h geometrically."""
-    from lfjax.network import NetSpec, init_network, network_step, zero_context
+    from lfjax.kernels.network import NetSpec, init_network, network_step, zero_context
 
     spec = NetSpec(widths=(16, 8, 8), obs_dim=5, cell=CellSpec(num_actions=3, layer_norm=layer_norm), forward=True)
     params = init_network(jax.random.key(1), spec)

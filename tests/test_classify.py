@@ -1,4 +1,4 @@
-"""Supervised Local-Forward (lfjax.classify, lfjax.data): loaders on tiny files in the
+"""Supervised Local-Forward (lfjax.classify, lfjax.io.data): loaders on tiny files in the
 real formats, no error crossing cells, vmap == per-cell loop, a digits accuracy floor,
 and the CLI (outputs, the pure train's numbers, bad input)."""
 
@@ -16,9 +16,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from lfjax import classify, data
-from lfjax.cells import cell_apply
-from lfjax.network import cells_of, init_network
+from lfjax import classify
+from lfjax.io import data
+from lfjax.kernels.cells import cell_apply
+from lfjax.kernels.network import cells_of, init_network
 
 # ---------------------------------------------------------------------------
 # Loaders: files written here byte by byte in the formats as distributed

@@ -150,7 +150,8 @@ def test_refuses_to_overwrite_a_run(smoke_run):
 
 
 def test_saved_policy_loads_and_plays(smoke_run):
-    from lfjax import envs, policy
+    from lfjax import envs
+    from lfjax.io import policy
 
     out, _ = smoke_run
     pi = policy.load(out, seed=1)

@@ -4,7 +4,7 @@ import jax
 import numpy as np
 import pytest
 
-from lfjax import driver
+from lfjax.drivers import driver
 from tests.helpers import tiny_cfg
 
 TINY = dict(  # on top of tests.helpers.tiny_cfg

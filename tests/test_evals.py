@@ -7,7 +7,7 @@ import pytest
 
 from lfjax import run as lfrun
 from lfjax.config import ConfigError, make_config
-from lfjax.store import read_evals
+from lfjax.io.store import read_evals
 from tests.helpers import tiny_cfg
 
 # 2 seeds, 3000 steps in 30 chunks of 100 (4 envs); an evaluation every 10 chunks

@@ -71,7 +71,7 @@ def test_learning_curves_carry_the_last_return_forward():
 
 
 def _params(over: dict) -> int:
-    from lfjax.accounting import lf_accounting
+    from lfjax.agents.accounting import lf_accounting
     from lfjax.envs import make_env
 
     env = make_env(over["env"])

@@ -105,7 +105,7 @@ def test_bad_env_is_one_line(env, msg, capsys, tmp_path):
 def test_checkpointed_host_envs_resume_exactly(tmp_path):
     """The trainer's chunks on host envs: continuing from a saved state and its pickled
     envs gives the same metrics and parameters, bit for bit, as going on."""
-    from lfjax.trainer import make_trainer, seed_batched, seed_keys
+    from lfjax.learners.trainer import make_trainer, seed_batched, seed_keys
 
     cfg = make_config(
         env="gymnasium:CartPole-v1",

@@ -8,7 +8,7 @@ import pytest
 
 from lfjax.agents import lf
 from lfjax.config import make_config
-from lfjax.network import init_network, out_masks, stack_cells
+from lfjax.kernels.network import init_network, out_masks, stack_cells
 from tests.helpers import random_batch, tiny_cfg
 
 CASES = [

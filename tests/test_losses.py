@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from lfjax import losses
+from lfjax.kernels import losses
 
 
 @pytest.mark.parametrize("jit", [False, True])

@@ -10,10 +10,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from lfjax import losses, pqn
 from lfjax.agents import lf
 from lfjax.config import ConfigError, make_config, run_shape
-from lfjax.network import Context, init_network, network_step, out_masks, stack_cells
+from lfjax.kernels import losses
+from lfjax.kernels.network import Context, init_network, network_step, out_masks, stack_cells
+from lfjax.learners import pqn
 from lfjax.probes import ConstantReward, TwoStepChain, probe_spec
 from lfjax.train import main, make_trainer
 from tests.helpers import tiny_cfg
@@ -237,7 +238,7 @@ def test_truncation_bootstraps():
 def test_resume_round_trip_is_exact(tmp_path):
     """A pqn state (no replay, no target network) through the checkpoint file and back
     continues exactly as the uninterrupted run."""
-    from lfjax.store import load_state, save_state
+    from lfjax.io.store import load_state, save_state
 
     _, _, t, chunk = probe_trainer("chain", td_lambda=0.0)  # the lambda-0 probe's compilation
     init = jax.jit(t.init)

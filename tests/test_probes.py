@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from lfjax.network import Context
+from lfjax.kernels.network import Context
 from lfjax.probes import ConstantReward, TwoStepChain, probe_spec
 from lfjax.train import make_train, make_trainer
 from tests.helpers import tiny_cfg

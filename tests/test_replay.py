@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from lfjax import replay
+from lfjax.kernels import replay
 
 
 def _step(t: int, num_envs: int) -> replay.Transition:

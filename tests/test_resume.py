@@ -93,7 +93,7 @@ def test_sigint_writes_a_checkpoint_and_resumes(reference, tmp_path):
 def test_an_interrupt_inside_a_chunk_call_is_held_until_it_returns():
     """The chunk call donates its state: Ctrl-C inside it lands after it, when the
     new state exists to be checkpointed (the test above, made independent of timing)."""
-    from lfjax.driver import interrupts_held
+    from lfjax.drivers.driver import interrupts_held
 
     handlers = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
     reached = []
@@ -162,9 +162,9 @@ def test_interrupt_around_a_donated_chunk_loses_nothing_past_a_checkpoint(refere
     new state. Interrupted inside the call, after the state was consumed: the
     last periodic checkpoint stays as it was. Either way resume gives the
     uninterrupted run."""
-    from lfjax import driver
     from lfjax import run as lfrun
     from lfjax.config import make_config, parse_overrides
+    from lfjax.drivers import driver
 
     real = driver.sharded_fns
     calls = {"n": 0}

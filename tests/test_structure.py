@@ -1,4 +1,4 @@
-"""The package's shape: no import cycle inside ``lfjax/``.
+"""The package's shape: no import cycle inside ``lfjax/``, and imports only down its layers.
 
 Every import counts, also those inside functions or under ``if``: a lazy
 import only postpones a cycle to the first call, it does not remove it.
@@ -70,8 +70,8 @@ def find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
 def test_graph_sees_function_level_imports():
     graph = import_graph()
     assert "lfjax.train" in graph and "lfjax.run" in graph
-    # lfjax.store imports the trainer only inside a function (train_returns)
-    assert "lfjax.trainer" in graph["lfjax.store"]
+    # lfjax.io.store imports the trainer only inside a function (train_returns)
+    assert "lfjax.learners.trainer" in graph["lfjax.io.store"]
     assert find_cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": set()}) == ["a", "b", "c", "a"]
 
 
@@ -80,23 +80,72 @@ def test_no_import_cycle():
     assert cycle is None, "import cycle in lfjax: " + " -> ".join(cycle)
 
 
-def test_io_and_trainer_stay_below_the_cli():
+# The layers, lowest first: a module imports only from its own layer or lower ones.
+# The base (configuration, errors, environments) sits under every layer but the
+# kernels, which import nothing of lfjax outside lfjax/kernels/. Every module is in
+# exactly one layer, so a new module has to be placed before this test passes.
+LAYERS = (
+    (
+        "base",
+        {"lfjax", "lfjax.errors", "lfjax.config", "lfjax.hyper"}
+        | {"lfjax.env_names", "lfjax.envs", "lfjax.host_env", "lfjax.probes"},
+    ),
+    ("kernels", "lfjax.kernels"),
+    ("agents", "lfjax.agents"),
+    ("learners", "lfjax.learners"),
+    ("io", "lfjax.io"),
+    ("drivers", "lfjax.drivers"),
+    ("commands", {"lfjax.train", "lfjax.run", "lfjax.evaluate", "lfjax.classify", "lfjax.merge"}),
+)
+COMMANDS = LAYERS[-1][1]
+
+
+def layer_of(module: str) -> int:
+    """The index in LAYERS of the layer that holds ``module``."""
+    found = [
+        i
+        for i, (_, members) in enumerate(LAYERS)
+        if (module in members if isinstance(members, set) else module == members or module.startswith(members + "."))
+    ]
+    assert len(found) == 1, f"{module} is in layers {[LAYERS[i][0] for i in found]}: place it in exactly one"
+    return found[0]
+
+
+def test_every_import_goes_down_the_layers():
     graph = import_graph()
-    cli = {"lfjax.run", "lfjax.train", "lfjax.merge", "lfjax.policy", "lfjax.evaluate"}
-    assert not graph["lfjax.store"] & cli, graph["lfjax.store"]
-    assert not graph["lfjax.trainer"] & (cli | {"lfjax.store"}), graph["lfjax.trainer"]
+    assert {"lfjax.kernels.cells", "lfjax.learners.trainer", "lfjax.io.store", "lfjax.drivers.driver"} <= set(graph)
+    upward = {
+        (m, d): (LAYERS[layer_of(m)][0], LAYERS[layer_of(d)][0])
+        for m, deps in graph.items()
+        for d in deps
+        if layer_of(d) > layer_of(m)
+    }
+    assert not upward, f"imports from a higher layer: {upward}"
+
+
+def test_kernels_import_only_kernels():
+    graph = import_graph()
+    kernels = {m for m in graph if m.startswith("lfjax.kernels")}
+    assert {"lfjax.kernels.cells", "lfjax.kernels.network", "lfjax.kernels.losses", "lfjax.kernels.replay"} <= kernels
+    outside = {m: graph[m] - kernels for m in kernels if graph[m] - kernels}
+    assert not outside, outside
+
+
+def test_the_layers_check_catches_an_upward_import():
+    assert layer_of("lfjax.kernels.cells") < layer_of("lfjax.agents.lf") < layer_of("lfjax.learners.trainer")
+    assert layer_of("lfjax.learners.trainer") < layer_of("lfjax.io.store") < layer_of("lfjax.drivers.driver")
+    assert layer_of("lfjax.drivers.driver") < layer_of("lfjax.run") and layer_of("lfjax.config") == 0
 
 
 def test_one_driver_below_the_cli():
     """The chunk driver sits between the trainer and the CLI: it imports no CLI
     module, nothing it imports imports it, and the CLI drives chunks only through it."""
     graph = import_graph()
-    cli = {"lfjax.run", "lfjax.train", "lfjax.merge", "lfjax.policy", "lfjax.evaluate"}
-    assert "lfjax.trainer" in graph["lfjax.driver"] and "lfjax.driver" in graph["lfjax.run"]
-    assert not graph["lfjax.driver"] & cli, graph["lfjax.driver"]
-    for low in ("lfjax.trainer", "lfjax.store", "lfjax.sharding", "lfjax.host_env"):
-        assert "lfjax.driver" not in graph[low], low
-    assert "lfjax.trainer" not in graph["lfjax.run"]  # the CLI reaches the trainer through the driver
+    assert "lfjax.learners.trainer" in graph["lfjax.drivers.driver"] and "lfjax.drivers.driver" in graph["lfjax.run"]
+    assert not graph["lfjax.drivers.driver"] & COMMANDS, graph["lfjax.drivers.driver"]
+    for low in ("lfjax.learners.trainer", "lfjax.io.store", "lfjax.drivers.sharding", "lfjax.host_env"):
+        assert "lfjax.drivers.driver" not in graph[low], low
+    assert "lfjax.learners.trainer" not in graph["lfjax.run"]  # the CLI reaches the trainer through the driver
 
 
 # Import names whose distribution is named otherwise, for packages not installed here.

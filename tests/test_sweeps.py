@@ -198,7 +198,7 @@ def test_two_processes_on_loopback_equal_one_device(one_device, tmp_path):
         assert len(json.loads((d / f"process-{i}" / "summary.json").read_text())["final_return"]) == 8
     assert_same_result(d, one_device)
     # the merged parameters are loadable like a one-process run's
-    from lfjax import policy
+    from lfjax.io import policy
 
     pi = policy.load(d, seed=3, point=2)
     assert pi.act(np.zeros(4, np.float32)) in (0, 1)

@@ -1,4 +1,4 @@
-"""TensorBoard output (``tensorboard=true``, lfjax.tb): the event files hold the metrics rows.
+"""TensorBoard output (``tensorboard=true``, lfjax.io.tb): the event files hold the metrics rows.
 
 Read back with TensorBoard's own reader (tensorboardX, the writer, has none);
 both come with the extra ``pip install -e ".[tensorboard]"``. The CLI end to end
@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 
 from lfjax.config import ConfigError
-from lfjax.store import MetricsWriter
-from lfjax.tb import INSTALL_HINT, TensorBoardWriter, run_dir_name, summary_writer_class, tag
-from lfjax.trainer import ChunkMetrics
+from lfjax.io.store import MetricsWriter
+from lfjax.io.tb import INSTALL_HINT, TensorBoardWriter, run_dir_name, summary_writer_class, tag
+from lfjax.learners.trainer import ChunkMetrics
 
 
 def read_scalars(run_dir):

@@ -1,4 +1,4 @@
-"""The trainer's pieces on their own (lfjax.rollout, lfjax.trainer, lfjax.pqn.block):
+"""The trainer's pieces on their own (lfjax.learners.rollout, lfjax.learners.trainer, lfjax.learners.pqn.block):
 the env step, the replay learner's acting and update blocks, a chunk's metrics,
 pqn's block on the shared rollout, and evaluation's common random numbers.
 
@@ -12,8 +12,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from lfjax import pqn, rollout, trainer
-from lfjax.rollout import BlockStats
+from lfjax.learners import pqn, rollout, trainer
+from lfjax.learners.rollout import BlockStats
 from tests.helpers import tiny_cfg
 
 # train_every=8 over 4 envs: 2 vectorised steps per block, 1 update

@@ -25,7 +25,7 @@ class Agent(NamedTuple):
 
     ``fit(params, opt_state, obs [B, D], ctx [B, ...], a [B], y [B, C], hyper=None)``
     is one gradient step of every cell (head) towards targets ``y`` that the
-    caller computed (learner=pqn's Q(lambda) targets, :mod:`lfjax.pqn`): the
+    caller computed (learner=pqn's Q(lambda) targets, :mod:`lfjax.learners.pqn`): the
     same local losses as ``update`` without its replay targets. ``ctx`` is the
     context h_{t-1} each sample was acted in (kept, not recomputed); the input
     a cell takes from the cell below is recomputed from ``obs`` with ``params``.

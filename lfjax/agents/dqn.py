@@ -8,9 +8,9 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from lfjax import losses
 from lfjax.agents.base import Agent, UpdateMetrics, apply_updates, count_params, make_optimizer
-from lfjax.replay import Transition
+from lfjax.kernels import losses
+from lfjax.kernels.replay import Transition
 
 
 class MLP(nn.Module):

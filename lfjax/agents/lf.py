@@ -1,8 +1,8 @@
 """Local-Forward (LF) and Artificial Dopamine (AD) agents.
 
 Both are a stack of cells trained by per-cell TD losses; they differ only in
-the cell (:class:`lfjax.cells.CellSpec`) and the input wiring
-(:class:`lfjax.network.NetSpec`), chosen by config before tracing.
+the cell (:class:`lfjax.kernels.cells.CellSpec`) and the input wiring
+(:class:`lfjax.kernels.network.NetSpec`), chosen by config before tracing.
 
 The update (DESIGN 1.3, 1.4):
 
@@ -20,7 +20,7 @@ above, on the stacked parameter layout; ``loop``, cell by cell at each cell's
 own widths; ``fused``, cell by cell with each gradient taken from the vjp of
 step 1's forward (see :func:`fused_grads`). ``loop`` and ``fused`` keep the
 parameters and the optimiser state per cell (the ``cells`` layout of
-:mod:`lfjax.network`).
+:mod:`lfjax.kernels.network`).
 """
 
 from __future__ import annotations
@@ -30,10 +30,10 @@ from functools import partial
 import jax
 import jax.numpy as jnp
 
-from lfjax import losses
 from lfjax.agents.base import Agent, UpdateMetrics, apply_updates, make_optimizer
-from lfjax.cells import CellSpec, cell_apply, init_cell
-from lfjax.network import (
+from lfjax.kernels import losses
+from lfjax.kernels.cells import CellSpec, cell_apply, init_cell
+from lfjax.kernels.network import (
     Context,
     NetSpec,
     burn_in,
@@ -44,7 +44,7 @@ from lfjax.network import (
     out_masks,
     zero_context,
 )
-from lfjax.replay import Transition
+from lfjax.kernels.replay import Transition
 
 
 def net_spec(cfg, obs_dim: int, num_actions: int) -> NetSpec:
@@ -276,7 +276,7 @@ def network_losses(
 
 
 def layout_of(cfg) -> str:
-    """The parameter layout an update needs (:mod:`lfjax.network`)."""
+    """The parameter layout an update needs (:mod:`lfjax.kernels.network`)."""
     return "stacked" if cfg.layer_update == "vmap" else "cells"
 
 

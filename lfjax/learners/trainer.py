@@ -7,13 +7,13 @@ Structure of a run (all static, decided from the config before tracing)::
     block = acts_per_block vectorised env steps, then updates_per_block updates
             (replay_block = act_block + update_block)
 
-With ``learner=pqn`` (:mod:`lfjax.pqn`) a block is one rollout of
+With ``learner=pqn`` (:mod:`lfjax.learners.pqn`) a block is one rollout of
 ``rollout_steps`` vectorised steps and its epochs of minibatch updates
-(:func:`lfjax.pqn.block`), with no replay, no target network and no warm-up;
-the env step and the evaluation (:mod:`lfjax.rollout`), the chunk, its metrics
+(:func:`lfjax.learners.pqn.block`), with no replay, no target network and no warm-up;
+the env step and the evaluation (:mod:`lfjax.learners.rollout`), the chunk, its metrics
 and the CLI's driver are the same.
 
-Every piece is a module-level pure function of a :class:`lfjax.rollout.Static`
+Every piece is a module-level pure function of a :class:`lfjax.learners.rollout.Static`
 (what is fixed before tracing, built once per config) and the traced state;
 :func:`make_trainer` only binds them into a :class:`Trainer`.
 
@@ -21,7 +21,7 @@ The update schedule is part of the loop structure rather than a traced
 ``lax.cond``: under ``vmap`` over seeds a ``cond`` would run both branches.
 
 ``train(key)`` runs the whole thing as one ``lax.scan`` per phase, pure, so
-``jax.jit(jax.vmap(train))(keys)`` is a seed sweep. :mod:`lfjax.driver` drives
+``jax.jit(jax.vmap(train))(keys)`` is a seed sweep. :mod:`lfjax.drivers.driver` drives
 the same chunk functions one chunk per call (for the CLI and the benchmarks),
 which gives progress, metrics written as they come and checkpoints, with the
 same result as ``train`` for the same key.
@@ -41,11 +41,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from lfjax import envs, pqn, replay
+from lfjax import envs
 from lfjax.agents import Agent, UpdateMetrics
 from lfjax.config import Config, RunShape
 from lfjax.hyper import Hyper, from_config
-from lfjax.rollout import (
+from lfjax.kernels import replay
+from lfjax.learners import pqn
+from lfjax.learners.rollout import (
     BlockStats,
     EnvStep,
     EvalResult,
@@ -197,7 +199,7 @@ def init_state(static: Static, key: jax.Array, hyper: Hyper | None = None) -> Tr
 
 
 def act_step(static: Static, ts: TrainState, t: jax.Array) -> tuple[TrainState, StepStats]:
-    """One env step (:func:`lfjax.rollout.env_step`) written to the replay as its
+    """One env step (:func:`lfjax.learners.rollout.env_step`) written to the replay as its
     ``t``-th vectorised step (``t`` unbatched: the write stays a slice under vmap)."""
     env, stored = static.env, static.agent.context_shape is not None
     buffer_state = ts.buffer_state
@@ -226,7 +228,7 @@ def act_block(static: Static, ts: TrainState, t0: jax.Array) -> tuple[TrainState
 
 def update_step(static: Static, ts: TrainState, t_written: jax.Array) -> tuple[TrainState, UpdateMetrics]:
     """One ``agent.update`` on a batch sampled from the replay's first ``t_written``
-    steps (``lr_decay=linear``: lr scaled by :func:`lfjax.rollout.lr_scale`);
+    steps (``lr_decay=linear``: lr scaled by :func:`lfjax.learners.rollout.lr_scale`);
     UpdateMetrics leaves ``[C]``."""
     key, k_sample = jax.random.split(ts.key)
     batch = static.buffer.sample(ts.buffer_state, k_sample, t_written)
@@ -353,7 +355,7 @@ class SeedBatched(NamedTuple):
 
 def seed_batched(t: Trainer) -> SeedBatched:
     """What a notebook or a test calls chunk by chunk, on one device (the CLI and
-    the benchmarks go through :mod:`lfjax.driver`, sharded over devices).
+    the benchmarks go through :mod:`lfjax.drivers.driver`, sharded over devices).
 
     The chunks consume (donate) the state they are given, so the replay is
     not copied per call: use the state they return, not the one passed in.

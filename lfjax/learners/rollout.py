@@ -1,11 +1,11 @@
 """What every learner shares: the run's carry, its static context, the vectorised
 env step, a rollout of env steps, and evaluation.
 
-A learner (the replay learner in :mod:`lfjax.trainer`, ``learner=pqn`` in
-:mod:`lfjax.pqn`) is a *block* ``(Static, TrainState, t0) -> (TrainState,
+A learner (the replay learner in :mod:`lfjax.learners.trainer`, ``learner=pqn`` in
+:mod:`lfjax.learners.pqn`) is a *block* ``(Static, TrainState, t0) -> (TrainState,
 BlockStats)`` built from these pieces: it acts through :func:`env_step` (or
 :func:`rollout`), learns from the :class:`EnvStep` records, and returns the
-block's sums, which :func:`lfjax.trainer.chunk` turns into a metrics row.
+block's sums, which :func:`lfjax.learners.trainer.chunk` turns into a metrics row.
 
 Every function here is pure and unbatched over seeds (``vmap`` them over a
 leading run axis). What is fixed before tracing (the env, the agent, the replay's
@@ -26,10 +26,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from lfjax import envs, replay
+from lfjax import envs
 from lfjax.agents import Agent, make_agent
 from lfjax.config import Config, RunShape, run_shape
 from lfjax.hyper import Hyper
+from lfjax.kernels import replay
 
 # ---------------------------------------------------------------------------
 # Carries and records

@@ -2,11 +2,11 @@
 with every cell learning from its own targets.
 
 One iteration of the learner is :func:`block` (the trainer's ``train_chunk`` runs
-``blocks_per_chunk`` of them, :func:`lfjax.trainer.chunk`):
+``blocks_per_chunk`` of them, :func:`lfjax.learners.trainer.chunk`):
 
 1. **rollout**: ``num_envs`` envs step ``rollout_steps`` (T) steps in a
-   ``lax.scan`` (:func:`lfjax.rollout.rollout`), acting epsilon-greedy on the
-   acting head's Q (:func:`lfjax.rollout.env_step`, the replay learner's own);
+   ``lax.scan`` (:func:`lfjax.learners.rollout.rollout`), acting epsilon-greedy on the
+   acting head's Q (:func:`lfjax.learners.rollout.env_step`, the replay learner's own);
    the context h_{t-1} is carried and reset to zeros at every episode start;
 2. **targets**, once per rollout, with the rollout's parameters: one batched
    forward over the T x E next states (the final observation where an episode
@@ -43,8 +43,9 @@ import chex
 import jax
 import jax.numpy as jnp
 
-from lfjax import losses, rollout
-from lfjax.rollout import BlockStats, Static, TrainState
+from lfjax.kernels import losses
+from lfjax.learners import rollout
+from lfjax.learners.rollout import BlockStats, Static, TrainState
 
 
 class Samples(NamedTuple):
@@ -62,7 +63,7 @@ def cell_lambda_targets(r_t, terminated_t, truncated_t, q_t, gamma, lambda_) -> 
     ``r_t, terminated_t, truncated_t [T, E]``: what step t gave; ``q_t
     [T, E, C, A]``: every cell's Q-values of the state after step t (its final
     observation where the episode ended). Cell c's targets use only
-    ``q_t[:, :, c]`` (:func:`lfjax.losses.q_lambda_returns` per env and cell).
+    ``q_t[:, :, c]`` (:func:`lfjax.kernels.losses.q_lambda_returns` per env and cell).
     """
     chex.assert_rank([r_t, terminated_t, truncated_t, q_t], [2, 2, 2, 4])
     chex.assert_equal_shape([r_t, terminated_t, truncated_t])

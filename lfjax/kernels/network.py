@@ -3,7 +3,7 @@
 Parameters come in two layouts, both read by :func:`cells_of`:
 
 - ``stacked``: one dict whose leaves carry a leading layer axis ``[L, ...]``,
-  padded to the widest cell (see :mod:`lfjax.cells`): what a ``jax.vmap`` over
+  padded to the widest cell (see :mod:`lfjax.kernels.cells`): what a ``jax.vmap`` over
   the cells needs (``layer_update=vmap``);
 - ``cells``: a tuple of L dicts, each cell at its own shapes: what a cell-by-cell
   update needs (``layer_update=loop|fused``). It saves the update from slicing
@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from lfjax.cells import CellSpec, cell_apply, init_cell, pad_cell, unpad_cell
+from lfjax.kernels.cells import CellSpec, cell_apply, init_cell, pad_cell, unpad_cell
 
 
 class NetSpec(NamedTuple):

@@ -1,6 +1,6 @@
 """Saved policies: ``load(out_dir)`` gives an object that acts on raw observations.
 
-from lfjax import policy
+from lfjax.io import policy
 pi = policy.load("runs/breakout-lf-...")      # seed 0, the acting head
 pi.reset()
 a = pi.act(obs)                               # greedy; pi.act(obs, epsilon=0.05, key=k)
@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from lfjax.config import ConfigError, make_config
-from lfjax.store import FORMAT_VERSION, CheckpointError, restore_msgpack
+from lfjax.io.store import FORMAT_VERSION, CheckpointError, restore_msgpack
 
 
 def _read_run(out_dir: str | Path):
@@ -40,7 +40,7 @@ def load_params(out_dir: str | Path):
     """(config, trainer, params with runs on the leading axis) of a finished run.
 
     A run is a seed; with a sweep, run ``point * num_seeds + seed``."""
-    from lfjax.trainer import make_trainer
+    from lfjax.learners.trainer import make_trainer
 
     out, cfg, meta = _read_run(out_dir)
     if meta.get("format_version") != FORMAT_VERSION:

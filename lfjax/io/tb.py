@@ -53,7 +53,7 @@ def tag(column: str) -> str:
 class TensorBoardWriter:
     """One ``tensorboardX.SummaryWriter`` per run of this process, under ``root``.
 
-    ``write(rows)`` takes the rows :class:`lfjax.store.MetricsWriter` writes
+    ``write(rows)`` takes the rows :class:`lfjax.io.store.MetricsWriter` writes
     (dicts keyed by its columns, one per run, in ``labels``' order).
     ``resume_step``: the env step of the checkpoint resumed from; events of
     later steps, written before the run stopped, are purged.

@@ -32,14 +32,14 @@ import jax
 import numpy as np
 from tqdm import tqdm
 
-from lfjax import sharding
 from lfjax.config import Config
+from lfjax.drivers import sharding
 from lfjax.env_names import is_gymnasium
 from lfjax.errors import Diverged
 from lfjax.host_env import load_host_envs, prune_host_envs, save_host_envs
 from lfjax.hyper import Hyper, RunGrid, run_grid
-from lfjax.store import load_state, save_params, save_state
-from lfjax.trainer import ChunkMetrics, EvalResult, Trainer, TrainState, make_trainer, seed_keys, split_run_key
+from lfjax.io.store import load_state, save_params, save_state
+from lfjax.learners.trainer import ChunkMetrics, EvalResult, Trainer, TrainState, make_trainer, seed_keys, split_run_key
 
 # ---------------------------------------------------------------------------
 # A run's pieces: the sharded functions and their inputs
@@ -47,7 +47,7 @@ from lfjax.trainer import ChunkMetrics, EvalResult, Trainer, TrainState, make_tr
 
 
 class RunFns(NamedTuple):
-    """The trainer's functions over the sharded run axis (see lfjax.sharding)."""
+    """The trainer's functions over the sharded run axis (see lfjax.drivers.sharding)."""
 
     init: Any  # (key data [R, 2], Hyper [R]) -> TrainState [R]
     warmup_chunk: Any  # (TrainState [R], chunk index) -> (TrainState, ChunkMetrics [R])
@@ -172,7 +172,7 @@ def step(s: Setup, carry: Carry) -> tuple[Carry, ChunkMetrics]:
     """The next chunk: a warm-up chunk while the replay fills, a train chunk after.
 
     ``carry.state`` is consumed (donated): use the returned one. The metrics
-    are sharded like the state (:func:`lfjax.sharding.local` for this process's rows).
+    are sharded like the state (:func:`lfjax.drivers.sharding.local` for this process's rows).
     """
     c = carry.chunk
     chunk_fn = s.fns.warmup_chunk if c < s.trainer.shape.warmup_chunks else s.fns.train_chunk
@@ -308,7 +308,7 @@ class Progress:
 
 class Evals:
     """The evaluation along a run: every ``every`` chunks (0: never), written by
-    ``writer`` (:class:`lfjax.store.EvalWriter`); ``seconds`` it took this sitting."""
+    ``writer`` (:class:`lfjax.io.store.EvalWriter`); ``seconds`` it took this sitting."""
 
     def __init__(self, every: int, writer: Any):
         self.every, self.writer, self.seconds = every, writer, 0.0
@@ -338,7 +338,7 @@ class Hooks(NamedTuple):
     # (metrics, params, env steps, labels) of this process's runs after each train
     # chunk; raises Diverged to stop the run (check_finite)
     guard: Callable[[ChunkMetrics, Any, int, list[dict]], None] | None = None
-    rows: Any = None  # .write(metrics, labels) after each chunk, .close(): lfjax.store.MetricsWriter
+    rows: Any = None  # .write(metrics, labels) after each chunk, .close(): lfjax.io.store.MetricsWriter
     checkpoints: Checkpoints | None = None
     evals: Evals | None = None  # after the checkpoint: an interrupt inside an evaluation loses no state
     progress: Progress | None = None

@@ -1,13 +1,13 @@
 """The files of a run, in their formats: written atomically, read back checked.
 
 - ``checkpoint/params.msgpack`` + ``meta.json``: the parameters of every run
-  (runs on the leading axis), what :mod:`lfjax.policy` loads;
+  (runs on the leading axis), what :mod:`lfjax.io.policy` loads;
 - ``checkpoint/state.msgpack``: the whole training state, what resume reads;
 - ``metrics.csv``: one row per (run, chunk);
 - the per-grid-point summary of a sweep.
 
-The chunk driver (:mod:`lfjax.driver`), the CLI (:mod:`lfjax.run`), policy
-loading (:mod:`lfjax.policy`) and :mod:`lfjax.merge` all read and write
+The chunk driver (:mod:`lfjax.drivers.driver`), the CLI (:mod:`lfjax.run`), policy
+loading (:mod:`lfjax.io.policy`) and :mod:`lfjax.merge` all read and write
 through here; it imports none of them.
 """
 
@@ -87,7 +87,7 @@ def save_params(out: Path, params, cfg: Config, trainer, labels: list[dict]) -> 
 def save_state(out: Path, host, chunk: int) -> None:
     """The whole training state after ``chunk`` chunks, in one atomic file.
 
-    ``host``: this process's rows as numpy, key as key data (:func:`lfjax.driver.to_host`).
+    ``host``: this process's rows as numpy, key as key data (:func:`lfjax.drivers.driver.to_host`).
     The chunk count is inside the payload, so a crash between two writes can
     never pair a state with the wrong position.
     """
@@ -144,7 +144,7 @@ class MetricsWriter:
         self, path: Path, num_cells: int, label_cols: list[str], keep_rows: int | None = None, tensorboard=None
     ):
         """``keep_rows``: resume, keeping that many data rows (those of the checkpoint).
-        ``tensorboard``: a :class:`lfjax.tb.TensorBoardWriter` that gets every row too."""
+        ``tensorboard``: a :class:`lfjax.io.tb.TensorBoardWriter` that gets every row too."""
         self.label_cols = label_cols
         self.tensorboard = tensorboard
         self.cols = label_cols + ["env_steps", "episodes", "return_mean", "length_mean", "epsilon"]
@@ -266,7 +266,7 @@ def read_metrics(path: Path, num_runs: int) -> dict[str, np.ndarray]:
 
 def train_returns(path: Path, num_runs: int) -> list[float]:
     """Per run: the paper's metric (:func:`lfjax.train.tail_return`) from ``metrics.csv``."""
-    from lfjax.trainer import tail_return
+    from lfjax.learners.trainer import tail_return
 
     m = read_metrics(path, num_runs)
     return [float(x) for x in tail_return(m["episodes"], m["return_mean"])]

@@ -13,7 +13,7 @@ from typing import NamedTuple
 
 from lfjax.agents import lf as lf_agent
 from lfjax.agents.dqn import matched_widths
-from lfjax.network import NetSpec
+from lfjax.kernels.network import NetSpec
 
 
 class Accounting(NamedTuple):
