@@ -16,8 +16,9 @@ from lfjax.learners import pqn, rollout, trainer
 from lfjax.learners.rollout import BlockStats
 from tests.helpers import tiny_cfg
 
-# train_every=8 over 4 envs: 2 vectorised steps per block, 1 update
-CFG = dict(train_every=8, target_update_every=1000)
+# train_every=8 over 4 envs: 2 vectorised steps per block, 1 update; the stored context
+# (the classic preset's is burn-in, whose 10-step windows two written steps do not fill)
+CFG = dict(train_every=8, target_update_every=1000, context="stored")
 
 
 @functools.cache
