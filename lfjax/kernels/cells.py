@@ -168,7 +168,12 @@ def cell_apply(p: dict, u: jax.Array, spec: CellSpec, out_mask: jax.Array | None
 
     if spec.attention == "lf":
         # One tanh layer per action: w_a = tanh(W_q^a h + b_a); Q_a = <w_a, h>.
-        w = jnp.tanh(jnp.einsum("j,jai->ai", h, p["w_q"]) + p["b_q"])
+        # As one [W_in] x [W_in, A*W_out] matmul: then the gradient of w_q comes out
+        # in w_q's own layout, where the 3-D einsum's came out transposed, so Adam
+        # read it strided and a transposed copy of w_q was made every update
+        # (python -m benchmarks.profile_update; same numbers to float rounding).
+        n_a, w_out = p["w_q"].shape[1:]
+        w = jnp.tanh((h @ p["w_q"].reshape(width, n_a * w_out)).reshape(n_a, w_out) + p["b_q"])
     else:
         # AD: per-head query/key from the cell input; W = z2^T z1 summed over heads.
         z1 = jnp.einsum("d,dhw->hw", u, p["w_z1"])
