@@ -176,8 +176,10 @@ def cell_apply(p: dict, u: jax.Array, spec: CellSpec, out_mask: jax.Array | None
         w = jnp.tanh((h @ p["w_q"].reshape(width, n_a * w_out)).reshape(n_a, w_out) + p["b_q"])
     else:
         # AD: per-head query/key from the cell input; W = z2^T z1 summed over heads.
-        z1 = jnp.einsum("d,dhw->hw", u, p["w_z1"])
-        z2 = jnp.einsum("d,dha->ha", u, p["w_z2"])
+        # (as 2-D matmuls, for the gradient's layout: see the LF heads above)
+        _, n_h, w_z = p["w_z1"].shape
+        z1 = (u @ p["w_z1"].reshape(d_in, n_h * w_z)).reshape(n_h, w_z)
+        z2 = (u @ p["w_z2"].reshape(d_in, n_h * spec.num_actions)).reshape(n_h, spec.num_actions)
         w = jnp.tanh(standardise_rows(jnp.einsum("ha,hw->aw", z2, z1), mask))
     q = (w * mask) @ h
     if spec.scaled_q:
