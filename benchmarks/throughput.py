@@ -385,7 +385,8 @@ def main(argv=None):
     ap.add_argument(
         "--baseline",
         metavar="COMMIT",
-        help="also time LF's training rows at COMMIT (a git worktree), in this sitting, beside today's",
+        help="also time LF's training rows at COMMIT (a git worktree), in this sitting, beside today's; "
+        "several as COMMIT,COMMIT (the first is the issue's 2x target, the others are shown beside it)",
     )
     ap.add_argument("--render", metavar="JSON", help="only rewrite RESULTS.md from a results file of an earlier run")
     args = ap.parse_args(argv)
@@ -451,6 +452,7 @@ def main(argv=None):
     # 4. whole training throughput, and the env alone
     tiny = dict(total_steps=4000, learning_starts=1000, log_interval=1000, layers=(16, 16)) if q else {}
     res["train"] = []
+    baselines = [c for c in (args.baseline or "").split(",") if c]
     for env in ("breakout",) if q else ("breakout", "seaquest"):
         cfgs = []
         for agent, lu in (
@@ -463,11 +465,13 @@ def main(argv=None):
         base = []
 
         def baseline(i, env=env, base=base):
-            if args.baseline and i == 0:  # between the first and second rounds
+            if i != 0:  # between the first and second rounds
+                return
+            for commit in baselines:
                 try:
-                    base.append(baseline_train(args.baseline, env, tiny))
+                    base.append(baseline_train(commit, env, tiny))
                 except (RuntimeError, subprocess.CalledProcessError) as e:  # keep the sitting's other rows
-                    print(f"baseline {args.baseline}: {e}", flush=True)
+                    print(f"baseline {commit}: {e}", flush=True)
 
         rows = bench_train_rounds(cfgs, rounds=2 if q else 3, between=baseline)
         res["train"] += rows[:1] + base + rows[1:]
@@ -697,7 +701,8 @@ def targets(res) -> list[dict]:
                 f"{lf_best[0] / dqn:.2f}x ({lf_best[1]})",
                 lf_best[0] >= dqn,
             )
-        base = [r for r in res["train"] if r.get("baseline") and r["env"] == env]
+        # the first baseline commit is the target's; later ones are only shown in the table
+        base = [r for r in res["train"] if r.get("baseline") and r["env"] == env][:1]
         if base:
             now = rows[("lf", "fused")]
             add(

@@ -82,6 +82,7 @@ from lfjax.config import (
     _parse_int,
     _parse_int_tuple,
 )
+from lfjax.hyper import seed_keys
 from lfjax.io.data import DATASETS, Dataset, load_dataset
 from lfjax.kernels.cells import CellSpec, cell_apply, pad_cell
 from lfjax.kernels.network import Context, NetSpec, cells_of, init_network, network_step, out_masks, zero_context
@@ -464,12 +465,6 @@ def make_classifier(cfg: ClassifyConfig, data: Dataset) -> Classifier:
         return jax.lax.scan(epoch, init(key), jnp.arange(cfg.epochs))
 
     return Classifier(cfg, model, init, epoch, evaluate, train, steps, matched)
-
-
-def seed_keys(seed: int, num_seeds: int) -> jax.Array:
-    """Seed i gets the same key whatever ``num_seeds`` is (as :func:`lfjax.train.seed_keys`)."""
-    base = jax.random.key(seed)
-    return jnp.stack([jax.random.fold_in(base, i) for i in range(num_seeds)])
 
 
 # ---------------------------------------------------------------------------

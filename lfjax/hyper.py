@@ -50,6 +50,12 @@ class RunGrid(NamedTuple):
         return len(self.labels)
 
 
+def seed_keys(seed: int, num_seeds: int) -> jax.Array:
+    """Seed i of a run gets the same key whatever ``num_seeds`` is (``[num_seeds]`` keys)."""
+    base = jax.random.key(seed)
+    return jnp.stack([jax.random.fold_in(base, i) for i in range(num_seeds)])
+
+
 def sweep_points(cfg) -> list[dict]:
     names = [n for n, _ in cfg.sweep]
     return [dict(zip(names, vals, strict=True)) for vals in itertools.product(*(v for _, v in cfg.sweep))]

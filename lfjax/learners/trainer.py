@@ -44,7 +44,7 @@ import numpy as np
 from lfjax import envs
 from lfjax.agents import Agent, UpdateMetrics
 from lfjax.config import Config, RunShape
-from lfjax.hyper import Hyper, from_config
+from lfjax.hyper import Hyper, from_config, seed_keys
 from lfjax.kernels import replay
 from lfjax.learners import pqn
 from lfjax.learners.rollout import (
@@ -336,12 +336,6 @@ def split_run_key(key: jax.Array) -> tuple[jax.Array, jax.Array]:
     """(init key, eval key) of a run: shared by ``train`` and the CLI."""
     k_init, k_eval = jax.random.split(key)
     return k_init, k_eval
-
-
-def seed_keys(seed: int, num_seeds: int) -> jax.Array:
-    """Seed i of a sweep gets the same key whatever ``num_seeds`` is."""
-    base = jax.random.key(seed)
-    return jnp.stack([jax.random.fold_in(base, i) for i in range(num_seeds)])
 
 
 class SeedBatched(NamedTuple):
