@@ -262,6 +262,9 @@ SWEEPS = {
             "acrobot-lf-noforward": dict(env="acrobot", forward_connections=False),
             "cartpole-lf-burnin": dict(env="cartpole", context="burn_in", context_len=10),
             "acrobot-lf-burnin": dict(env="acrobot", context="burn_in", context_len=10),
+            # burn-in from a zero context 10 steps back, against acting that carries the context
+            # over episodes of 100-500 steps: is the trained-on context too short? (FINDINGS s.3)
+            "acrobot-lf-burnin30": dict(env="acrobot", context="burn_in", context_len=30),
         },
     ),
 }
