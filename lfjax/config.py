@@ -288,8 +288,8 @@ _CLASSIC = dict(
     layer_update="fused",
 )
 # The cells' context by burn-in, as the AD reference: re-run the network over the 10
-# steps before each sampled one. The stored acting-time context, stale after ~12k
-# updates in a 50k replay, kept LF at 182 / 107 on CartPole (seeds 0, 1, 200k, training
+# steps before each sampled one. The stored acting-time context, on average 6k updates
+# old when sampled from a 50k replay (N / (2 train_every)), kept LF at 182 / 107 on CartPole (seeds 0, 1, 200k, training
 # return); burn-in gave 307 / 494 there (eval 470 against 269 / 194) and -98 / -191 on
 # Acrobot (against -112 / -137): `experiments.sweeps classic-context`, FINDINGS.md s. 3.
 _CLASSIC_CONTEXT = dict(context="burn_in", context_len=10)
