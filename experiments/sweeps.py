@@ -102,6 +102,14 @@ SWEEPS = {
             "lf-updates-scaled-q": dict(
                 agent="lf", layer_norm=True, scaled_q=True, batch_size=32, train_every=1, target_update_every=1000
             ),
+            # the cpu preset (lf-cpu-scaled-q) with the context by burn-in, as the AD reference: the
+            # stored context is on average 25k updates old here, and removing it lifted CartPole to
+            # the paper's (classic-context, FINDINGS s.3)
+            "lf-burnin": dict(agent="lf", context="burn_in", context_len=10),
+            # AD's cpu preset (ad-cpu) with burn-in: the classic preset's context, where ad met CartPole
+            "ad-burnin": dict(agent="ad", context="burn_in", context_len=10),
+            # the paper's ablation: no forward connections, so no context to go stale
+            "lf-noforward": dict(agent="lf", forward_connections=False),
         },
         curve_at=(100_000, 200_000, 300_000, 400_000, 500_000, 600_000, 1_000_000),
     ),
