@@ -88,7 +88,9 @@ def inner(quick: bool) -> dict:
 
 def run_forced(quick: bool) -> dict:
     """Run :func:`inner` in a subprocess with 4 forced host devices; its JSON."""
-    env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={FORCED}", JAX_PLATFORMS="cpu")
+    # The caller's XLA flags go through (the test suite compiles at -O0); the device count is added last.
+    flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={FORCED}".strip()
+    env = dict(os.environ, XLA_FLAGS=flags, JAX_PLATFORMS="cpu")
     args = [sys.executable, "-m", "benchmarks.sweep_devices", "--inner"] + (["--quick"] if quick else [])
     res = subprocess.run(args, env=env, capture_output=True, text=True, timeout=1200)
     if res.returncode != 0:
