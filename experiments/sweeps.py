@@ -110,6 +110,14 @@ SWEEPS = {
             "ad-burnin": dict(agent="ad", context="burn_in", context_len=10),
             # the paper's ablation: no forward connections, so no context to go stale
             "lf-noforward": dict(agent="lf", forward_connections=False),
+            # ad-burnin at more updates per env step: the conv net learns Asterix at dqn_minatar's
+            # update count and not on the cpu schedule (conv-16envs against conv-cpu-schedule).
+            # lf's cpu schedule (batch 128 every 4 env steps: 2x ad-burnin's updates and samples)
+            "ad-burnin-te4": dict(agent="ad", context="burn_in", context_len=10, train_every=4),
+            # and 4x ad-burnin's updates at the same samples per env step (batch 32 every 2)
+            "ad-burnin-b32-te2": dict(
+                agent="ad", context="burn_in", context_len=10, batch_size=32, train_every=2, target_update_every=1000
+            ),
         },
         curve_at=(100_000, 200_000, 300_000, 400_000, 500_000, 600_000, 1_000_000),
     ),
