@@ -281,6 +281,9 @@ SWEEPS = {
             # burn-in from a zero context 10 steps back, against acting that carries the context
             # over episodes of 100-500 steps: is the trained-on context too short? (FINDINGS s.3)
             "acrobot-lf-burnin30": dict(env="acrobot", context="burn_in", context_len=30),
+            # ad on the classic preset (burn-in) without forward connections: does what lifted lf on
+            # Acrobot (-73.8 / -77.5 against -108.9 / -113.5) lift ad (-106.0 / -394.7 on the preset)?
+            "acrobot-ad-noforward": dict(env="acrobot", agent="ad", forward_connections=False),
         },
     ),
 }
