@@ -284,6 +284,8 @@ SWEEPS = {
             # ad on the classic preset (burn-in) without forward connections: does what lifted lf on
             # Acrobot (-73.8 / -77.5 against -108.9 / -113.5) lift ad (-106.0 / -394.7 on the preset)?
             "acrobot-ad-noforward": dict(env="acrobot", agent="ad", forward_connections=False),
+            # and without its own h_{t-1} (recurrent): no context at all, as acrobot-lf-noforward
+            "acrobot-ad-nocontext": dict(env="acrobot", agent="ad", forward_connections=False, recurrent=False),
         },
     ),
 }
