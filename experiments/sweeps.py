@@ -286,6 +286,8 @@ SWEEPS = {
             "acrobot-ad-noforward": dict(env="acrobot", agent="ad", forward_connections=False),
             # and without its own h_{t-1} (recurrent): no context at all, as acrobot-lf-noforward
             "acrobot-ad-nocontext": dict(env="acrobot", agent="ad", forward_connections=False, recurrent=False),
+            # MountainCar (the matrix's budget, 400k), where lf never reached the flag with the context on
+            "mountain_car-lf-noforward": dict(env="mountain_car", total_steps=400_000, forward_connections=False),
         },
     ),
 }
