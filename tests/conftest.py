@@ -25,26 +25,3 @@ if "LFJAX_TEST_CACHE" not in os.environ:
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.environ["LFJAX_TEST_CACHE"])
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
-
-# Two workers take a test file each (--dist loadfile) in collection order, so a long
-# file collected last runs alone at the end while the other worker idles. The longest
-# files go first (longest-processing-time-first); within a file the order is kept.
-# The order is that of each file's summed test times in `python -m pytest --durations=50`
-# (2026-12-15, run beside two training jobs: the ranking, not the seconds).
-_LONGEST_FIRST = (
-    "test_sweeps.py",
-    "test_resume.py",
-    "test_benchmarks.py",
-    "test_experiments.py",
-    "test_local_updates.py",
-    "test_classify.py",
-    "test_agents.py",
-    "test_cli.py",
-    "test_evals.py",
-    "test_sharding_repeat.py",
-)
-
-
-def pytest_collection_modifyitems(config, items):
-    rank = {name: i for i, name in enumerate(_LONGEST_FIRST)}
-    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: a file's tests keep their order
