@@ -38,6 +38,8 @@ class Sweep:
 # dqn_minatar's own settings, for moving the matched MLP DQN onto them one at a time
 _MINATAR_SCHEDULE = dict(num_envs=1, batch_size=32, train_every=1, target_update_every=1000, buffer_size=100_000)
 _MINATAR_OPT = dict(optimizer="rmsprop", lr=2.5e-4, loss="huber")
+# the AD reference's context: the stack re-run over the 10 steps before each sample
+_BURN_IN = dict(context="burn_in", context_len=10)
 
 SWEEPS = {
     "asterix": Sweep(
@@ -105,19 +107,17 @@ SWEEPS = {
             # the cpu preset (lf-cpu-scaled-q) with the context by burn-in, as the AD reference: the
             # stored context is on average 25k updates old here, and removing it lifted CartPole to
             # the paper's (classic-context, FINDINGS s.3)
-            "lf-burnin": dict(agent="lf", context="burn_in", context_len=10),
+            "lf-burnin": dict(agent="lf", **_BURN_IN),
             # AD's cpu preset (ad-cpu) with burn-in: the classic preset's context, where ad met CartPole
-            "ad-burnin": dict(agent="ad", context="burn_in", context_len=10),
+            "ad-burnin": dict(agent="ad", **_BURN_IN),
             # the paper's ablation: no forward connections, so no context to go stale
             "lf-noforward": dict(agent="lf", forward_connections=False),
             # ad-burnin at more updates per env step: the conv net learns Asterix at dqn_minatar's
             # update count and not on the cpu schedule (conv-16envs against conv-cpu-schedule).
             # lf's cpu schedule (batch 128 every 4 env steps: 2x ad-burnin's updates and samples)
-            "ad-burnin-te4": dict(agent="ad", context="burn_in", context_len=10, train_every=4),
+            "ad-burnin-te4": dict(agent="ad", **_BURN_IN, train_every=4),
             # and 4x ad-burnin's updates at the same samples per env step (batch 32 every 2)
-            "ad-burnin-b32-te2": dict(
-                agent="ad", context="burn_in", context_len=10, batch_size=32, train_every=2, target_update_every=1000
-            ),
+            "ad-burnin-b32-te2": dict(agent="ad", **_BURN_IN, batch_size=32, train_every=2, target_update_every=1000),
         },
         curve_at=(100_000, 200_000, 300_000, 400_000, 500_000, 600_000, 1_000_000),
     ),
@@ -276,8 +276,8 @@ SWEEPS = {
         {
             "cartpole-lf-noforward": dict(env="cartpole", forward_connections=False),
             "acrobot-lf-noforward": dict(env="acrobot", forward_connections=False),
-            "cartpole-lf-burnin": dict(env="cartpole", context="burn_in", context_len=10),
-            "acrobot-lf-burnin": dict(env="acrobot", context="burn_in", context_len=10),
+            "cartpole-lf-burnin": dict(env="cartpole", **_BURN_IN),
+            "acrobot-lf-burnin": dict(env="acrobot", **_BURN_IN),
             # burn-in from a zero context 10 steps back, against acting that carries the context
             # over episodes of 100-500 steps: is the trained-on context too short? (FINDINGS s.3)
             "acrobot-lf-burnin30": dict(env="acrobot", context="burn_in", context_len=30),
