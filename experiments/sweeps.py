@@ -288,6 +288,15 @@ SWEEPS = {
             "acrobot-ad-nocontext": dict(env="acrobot", agent="ad", forward_connections=False, recurrent=False),
             # MountainCar (the matrix's budget, 400k), where lf never reached the flag with the context on
             "mountain_car-lf-noforward": dict(env="mountain_car", total_steps=400_000, forward_connections=False),
+            # Is it the context's information or its weight at init? A cell reads 4-6 observation
+            # entries beside 48-128 LayerNorm'd context units (unit variance each), so one LeCun
+            # draw over the concatenation gives the observation a few % of a fresh unit's input.
+            # context_init=zero: the fresh net is the context-free net, and the context rows learn.
+            "acrobot-ad-ctxzero": dict(env="acrobot", agent="ad", context_init="zero"),
+            # block: each input block (x, below, each context) an equal share of the variance
+            "acrobot-ad-ctxblock": dict(env="acrobot", agent="ad", context_init="block"),
+            "acrobot-lf-ctxzero": dict(env="acrobot", context_init="zero"),
+            "mountain_car-lf-ctxzero": dict(env="mountain_car", total_steps=400_000, context_init="zero"),
         },
     ),
 }

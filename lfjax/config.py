@@ -32,6 +32,7 @@ CHOICES = {
     "loss": ("mse", "huber"),
     "optimizer": ("adam", "rmsprop", "radam"),
     "context": ("stored", "burn_in"),
+    "context_init": ("fan_in", "zero", "block"),
     "layer_update": ("vmap", "loop", "fused"),
     "learner": ("replay", "pqn"),
     "lr_decay": ("none", "linear"),
@@ -98,6 +99,12 @@ class Config:
     eps_fraction: float = 0.1  # of total_steps, linear decay
     context: str = "stored"  # how a sampled transition gets h_{t-1}
     context_len: int = 10  # burn-in steps when context=burn_in
+    # the initial scale of the weights that read the context (h_{t-1}^{l+1}, h_{t-1}^l):
+    # fan_in: one LeCun draw over the whole concatenated input, as the reference's Dense;
+    # zero: those rows start at zero and the rest are drawn over the rest's fan-in, so the
+    # fresh net is the context-free net and learns to read the past only if it pays;
+    # block: every input block (below, x, each context) gets an equal share of the variance
+    context_init: str = "fan_in"
     # ---- learner (lfjax.learners.pqn) -------------------------------------
     # replay: the replay buffer and target network above; pqn: no replay, no target
     # network: num_envs envs step rollout_steps steps, every cell's Q(lambda) targets

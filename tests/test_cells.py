@@ -192,3 +192,43 @@ def test_forward_in_time_loop_is_bounded_only_with_layer_norm(layer_norm):
     else:
         # the same weights, no normalisation: within a few dozen steps it reaches 1e3x its first step
         assert norms.max() > 1e3 * norms[0].max()
+
+
+def test_input_row_scale_by_hand():
+    """Cell 0 of an AD-wired stack reads [x (5), h_{t-1}^1 (8), h_{t-1}^0 (16)]: 29 rows."""
+    from lfjax.kernels.network import NetSpec, input_row_scale
+
+    base = dict(widths=(16, 8, 8), obs_dim=5, cell=CellSpec(num_actions=3), recurrent=True)
+    np.testing.assert_array_equal(input_row_scale(NetSpec(**base), 0), np.ones(29))
+    zero = input_row_scale(NetSpec(**base, context_init="zero"), 0)
+    np.testing.assert_allclose(zero[:5], np.sqrt(29 / 5), rtol=1e-6)
+    np.testing.assert_array_equal(zero[5:], 0.0)
+    block = input_row_scale(NetSpec(**base, context_init="block"), 0)
+    # variance 1/(3 d_b) per row: each block's rows together carry a third of it
+    np.testing.assert_allclose(np.square(block / np.sqrt(29))[:5].sum(), 1 / 3, rtol=1e-6)
+    np.testing.assert_allclose(np.square(block / np.sqrt(29))[5:13].sum(), 1 / 3, rtol=1e-6)
+    np.testing.assert_allclose(np.square(block / np.sqrt(29))[13:].sum(), 1 / 3, rtol=1e-6)
+    # the top cell without recurrence has no context: nothing to scale
+    top = NetSpec(**dict(base, recurrent=False), context_init="zero")
+    np.testing.assert_array_equal(input_row_scale(top, 2), np.ones(8))
+
+
+@pytest.mark.parametrize("attention", ["lf", "ad"])
+def test_zero_context_init_starts_as_the_context_free_net(attention):
+    """context_init=zero: a fresh net's outputs do not depend on the context, and the
+    context rows still get a gradient (so the net can learn to read the past)."""
+    from lfjax.kernels.network import Context, NetSpec, init_network, network_step
+
+    cell = CellSpec(num_actions=3, attention=attention, layer_norm=True)
+    spec = NetSpec(widths=(16, 8, 8), obs_dim=5, cell=cell, recurrent=True, input_skip=True, context_init="zero")
+    params = init_network(jax.random.key(3), spec)
+    x = jax.random.normal(jax.random.key(4), (5,))
+    ctx_a = Context(h=jnp.zeros((3, 16)))
+    ctx_b = Context(h=jax.random.normal(jax.random.key(5), (3, 16)))
+    out_a, out_b = network_step(params, spec, ctx_a, x), network_step(params, spec, ctx_b, x)
+    np.testing.assert_allclose(out_a.q, out_b.q, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(out_a.h, out_b.h, rtol=1e-6, atol=1e-6)
+    g = jax.grad(lambda p: network_step(p, spec, ctx_b, x).q[0].sum())(params)
+    # cell 0's rows for h_{t-1}^1 (5:13) and h_{t-1}^0 (13:29) are zero but learn
+    assert np.abs(np.asarray(g["w_in"][0, 5:29])).sum() > 0
+    np.testing.assert_array_equal(np.asarray(params["w_in"][0, 5:29]), 0.0)

@@ -62,6 +62,7 @@ def net_spec(cfg, obs_dim: int, num_actions: int) -> NetSpec:
         forward=cfg.forward_connections,
         input_skip=cfg.input_skip,
         recurrent=cfg.recurrent,
+        context_init=cfg.context_init,
     )
 
 

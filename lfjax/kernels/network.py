@@ -37,6 +37,7 @@ class NetSpec(NamedTuple):
     forward: bool = True  # h_{t-1}^{l+1} into cell l
     input_skip: bool = False  # x_t into every cell above the first
     recurrent: bool = False  # h_{t-1}^l into cell l
+    context_init: str = "fan_in"  # the context rows' initial scale (lfjax.config.Config.context_init)
 
     @property
     def num_cells(self) -> int:
@@ -92,12 +93,48 @@ LAYOUTS = ("stacked", "cells")
 def init_network(key: jax.Array, spec: NetSpec, layout: str = "stacked") -> dict | tuple[dict, ...]:
     """The stack's parameters in ``layout`` (the same values in either)."""
     keys = jax.random.split(key, spec.num_cells)
-    cells = tuple(init_cell(keys[l], spec.input_dim(l), w, spec.cell) for l, w in enumerate(spec.widths))
+    cells = tuple(
+        _scale_input_rows(init_cell(keys[l], spec.input_dim(l), w, spec.cell), input_row_scale(spec, l))
+        for l, w in enumerate(spec.widths)
+    )
     if layout == "cells":
         return cells
     if layout != "stacked":
         raise ValueError(f"layout={layout!r}; accepted: {', '.join(LAYOUTS)}")
     return stack_cells(cells, spec)
+
+
+CONTEXT_BLOCKS = ("above_tm1", "own_tm1")
+
+
+def input_row_scale(spec: NetSpec, l: int) -> np.ndarray:
+    """``[D_in(l)]`` factors on the LeCun draw (std ``1/sqrt(D_in)``) of cell ``l``'s input rows.
+
+    ``fan_in``: all ones. ``zero``: the context blocks' rows 0, the others drawn at
+    the fan-in of the non-context blocks. ``block``: each of the n blocks gets
+    variance ``1/(n d_b)``, so each contributes an equal share to a fresh unit.
+    """
+    parts = spec.input_parts(l)
+    d_in = sum(n for _, n in parts)
+    if spec.context_init == "fan_in":
+        return np.ones((d_in,), np.float32)
+    if spec.context_init == "zero":
+        d_own = sum(n for name, n in parts if name not in CONTEXT_BLOCKS)
+        factors = [np.full((n,), 0.0 if name in CONTEXT_BLOCKS else np.sqrt(d_in / d_own)) for name, n in parts]
+    elif spec.context_init == "block":
+        factors = [np.full((n,), np.sqrt(d_in / (len(parts) * n))) for _, n in parts]
+    else:
+        raise ValueError(f"context_init={spec.context_init!r}; accepted: fan_in, zero, block")
+    return np.concatenate(factors).astype(np.float32)
+
+
+def _scale_input_rows(p: dict, scale: np.ndarray) -> dict:
+    """Every weight that reads the cell input ``u`` (its leading axis) times ``scale``."""
+    out = dict(p)
+    for name in ("w_in", "w_z1", "w_z2"):
+        if name in p:
+            out[name] = p[name] * scale.reshape((-1,) + (1,) * (p[name].ndim - 1))
+    return out
 
 
 def stack_cells(cells, spec: NetSpec) -> dict:
