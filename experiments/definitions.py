@@ -29,7 +29,15 @@ VARIANTS: dict[str, dict] = {
     "ad-single": dict(agent="ad", single_cell=True),
     # the AD reference's context: re-run the network over the 10 steps before each sampled one
     "ad-burnin": dict(agent="ad", context="burn_in", context_len=10),
+    # the replay-free learner (lfjax.learners.pqn) with PQN's settings (LEARNER_OVERRIDES)
+    "lf-pqn": dict(agent="lf", learner="pqn"),
+    "ad-pqn": dict(agent="ad", learner="pqn"),
+    "dqn-pqn": dict(agent="dqn", learner="pqn"),
 }
+
+
+def variant_learner(variant: str) -> str:
+    return VARIANTS[variant].get("learner", "replay")
 
 
 @dataclass(frozen=True)
@@ -44,8 +52,13 @@ class Budget:
     extra: tuple[tuple[str, object], ...] = ()  # further overrides (the tiny budget's small sizes)
     checkpoints: int = 5  # full-state checkpoints per run (resume after a crash loses < 1/5)
     per_game_steps: tuple[tuple[str, int], ...] = ()  # a task whose budget differs from its family's
+    # learner=pqn's steps (MinAtar, classic): PQN's own budgets (10M, 500k), whose envs
+    # run 128 (32) at a time and whose updates are few per env step
+    pqn_steps: tuple[int, int] = (10_000_000, 500_000)
 
-    def steps_for(self, game: str) -> int:
+    def steps_for(self, game: str, learner: str = "replay") -> int:
+        if learner == "pqn":
+            return self.pqn_steps[1] if game in CLASSIC_GAMES else self.pqn_steps[0]
         own = dict(self.per_game_steps)
         if game in own:
             return own[game]
@@ -84,6 +97,7 @@ BUDGETS = {
             ("eval_max_steps", 200),
         ),
         checkpoints=2,
+        pqn_steps=(3_000, 3_000),
     ),
 }
 
@@ -100,6 +114,7 @@ class Experiment:
     min_seeds: int = 0
     # evaluations along each run (``eval_every`` = steps / eval_points; evals.csv), 0: none
     eval_points: int = 0
+    learner: str = "replay"  # every variant's (the budget's steps and the paper's columns follow it)
 
 
 EXPERIMENTS = {
@@ -125,6 +140,24 @@ EXPERIMENTS = {
         CLASSIC_GAMES,
         ("lf", "ad", "dqn"),
         "CartPole, Acrobot, MountainCar x {lf, ad, dqn}",
+    ),
+    "pqn": Experiment(
+        "pqn",
+        MINATAR_GAMES,
+        ("lf-pqn", "ad-pqn", "dqn-pqn"),
+        "The replay-free learner (`learner=pqn`: PQN's MinAtar settings, 128 envs x 32 steps, Q(lambda) per cell,"
+        " no replay, no target network) on the five games x {lf, ad, the matched MLP}, at PQN's 10M steps. The"
+        " paper's columns are its replay AD and DQN at their full 5M steps (the replay-free learner's target);"
+        " gymnax PPO at 10M beside them",
+        learner="pqn",
+    ),
+    "pqn-classic": Experiment(
+        "pqn-classic",
+        CLASSIC_GAMES,
+        ("lf-pqn", "ad-pqn", "dqn-pqn"),
+        "The replay-free learner on classic control (PQN's CartPole settings: 32 envs x 64 steps, 500k steps)"
+        " x {lf, ad, the matched MLP}; the paper's columns are its replay curves at 1M steps",
+        learner="pqn",
     ),
     "context": Experiment(
         "context",
@@ -175,7 +208,7 @@ def run_overrides(spec: RunSpec) -> dict:
     b = BUDGETS[spec.budget]
     over = dict(VARIANTS[spec.variant])
     single = over.pop("single_cell", False)
-    steps = b.steps_for(spec.game)
+    steps = b.steps_for(spec.game, variant_learner(spec.variant))
     num_seeds = spec.seeds or b.num_seeds
     over.update(env=spec.game, preset=b.preset, total_steps=steps, num_seeds=num_seeds, progress=False)
     over.update(dict(b.extra))

@@ -44,6 +44,10 @@ AT_STEPS: dict[tuple[str, int], Reference] = {
     ("mountain_car", 1_000_000): Reference(-108.0, None, None, "paper Fig. 8 at 1M"),
 }
 
+# PPO on gymnax's MinAtar at 10M steps (gymnax's baselines), the replay-free learner's other
+# reference (there is no Seaquest value there)
+GYMNAX_PPO_10M = {"asterix": 15.0, "breakout": 28.0, "freeway": 58.0, "space_invaders": 131.0}
+
 # The fidelity issue's targets, on the paper's metric at the cpu budget: lf/ad at least the
 # paper's AD at that step count; dqn and dqn_minatar at least the MinAtar DQN; classic
 # control for lf, ad and dqn at these floors.
@@ -55,8 +59,25 @@ def reference(task: str, steps: int) -> Reference | None:
     return AT_STEPS.get((task, steps))
 
 
-def target(task: str, steps: int, agent: str) -> float | None:
-    """The return the fidelity issue asks of ``agent`` on ``task`` at ``steps`` (paper's metric)."""
+def full_budget(task: str) -> int:
+    """The paper's own step count: 5M on MinAtar, 1M on classic control."""
+    return 1_000_000 if task in CLASSIC_TARGETS else 5_000_000
+
+
+def reference_for(task: str, steps: int, learner: str = "replay") -> Reference | None:
+    """What a run of ``learner`` is set beside: the replay learner, the paper at the same step
+    count; the replay-free learner (PQN's budget, 10M), the paper at its full budget."""
+    return reference(task, full_budget(task) if learner == "pqn" else steps)
+
+
+def target(task: str, steps: int, agent: str, learner: str = "replay") -> float | None:
+    """The return asked of ``agent`` on ``task`` at ``steps`` (paper's metric): the fidelity
+    issue's for the replay learner; for ``learner=pqn`` (lf, ad), the paper's AD at 5M."""
+    if learner == "pqn":
+        if task in CLASSIC_TARGETS:
+            return CLASSIC_TARGETS[task] if agent in ("lf", "ad") else None
+        ref = reference(task, full_budget(task))
+        return ref.ad if ref is not None and agent in ("lf", "ad") else None
     if task in CLASSIC_TARGETS:
         return CLASSIC_TARGETS[task] if agent in ("lf", "ad", "dqn") else None
     ref = reference(task, steps)
@@ -72,6 +93,6 @@ def target(task: str, steps: int, agent: str) -> float | None:
 def paper_ad(game: str, steps: int | None = None) -> float | None:
     """The paper's AD value at ``steps`` (default: its full budget, 5M MinAtar / 1M classic)."""
     if steps is None:
-        steps = 1_000_000 if game in CLASSIC_TARGETS else 5_000_000
+        steps = full_budget(game)
     ref = reference(game, steps)
     return None if ref is None else ref.ad

@@ -122,7 +122,7 @@ def _save(fig, path: Path, title: str) -> bool:
     return True
 
 
-def plot_curves(runs: dict, games, variants, path: Path, title: str) -> bool:
+def plot_curves(runs: dict, games, variants, path: Path, title: str, learner: str = "replay") -> bool:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -147,11 +147,12 @@ def plot_curves(runs: dict, games, variants, path: Path, title: str) -> bool:
                 a = aggregate(rec.summary["final_return"])
                 ax.errorbar([steps[-1]], [a.mean], yerr=[0 if np.isnan(a.se) else a.se], fmt="o", color=colors[v], ms=4)
         at = max((int(r.config["total_steps"]) for r in (runs.get((g, v)) for v in variants) if r), default=0)
-        ref = paper.reference(g, at)
+        ref = paper.reference_for(g, at, learner)
         if ref is not None:
+            ref_at = paper.full_budget(g) if learner == "pqn" else at
             for val, mk, lab in ((ref.ad, "*", "paper AD"), (ref.dqn, "x", "paper DQN")):
                 if val is not None:
-                    ax.plot([at], [val], mk, color="black", ms=8, label=f"{lab} at {at // 1000:,}k")
+                    ax.plot([ref_at], [val], mk, color="black", ms=8, label=f"{lab} at {ref_at // 1000:,}k")
         ax.set_title(_title(g))
         ax.set_xlabel("env steps")
         ax.grid(alpha=0.3)
@@ -254,19 +255,25 @@ def experiment_section(root: Path, name: str, budget: str, figures: list[str]) -
     lines = [f"## {name}, budget `{budget}`", "", exp.description + ".", ""]
     lines += [f"![{name} {budget}]({f})" for f in figures] + ([""] if figures else [])
     is_minatar = all(g in MINATAR_GAMES for g in exp.games)
-    head = ["game", "steps"] + list(exp.variants) + ["paper AD", "paper DQN"] + (["MinAtar DQN"] if is_minatar else [])
+    pqn = exp.learner == "pqn"
+    papers = ["paper AD", "paper DQN"] + (["MinAtar DQN"] if is_minatar else [])
+    if pqn:  # set beside the paper's full budget (replay), and gymnax's PPO at 10M
+        papers = [f"{p} (full budget)" for p in papers] + (["gymnax PPO, 10M"] if is_minatar else [])
+    head = ["game", "steps"] + list(exp.variants) + papers
     lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for g in exp.games:
-        steps = b.steps_for(g)
-        ref = paper.reference(g, steps)
+        steps = b.steps_for(g, exp.learner)
+        ref = paper.reference_for(g, steps, exp.learner)
         row = [_title(g), f"{steps // 1000:,}k"] + [_cell(runs[(g, v)]) for v in exp.variants]
-        vals = (ref.ad, ref.dqn) + ((ref.minatar_dqn,) if is_minatar else ()) if ref else (None,) * (len(head) - 2)
-        row += [f"~{x:g}" if x is not None else "-" for x in vals[: len(head) - len(row)]]
+        vals = (ref.ad, ref.dqn) + ((ref.minatar_dqn,) if is_minatar else ()) if ref else (None,) * 3
+        vals = vals[: 3 if is_minatar else 2] + ((paper.GYMNAX_PPO_10M.get(g),) if pqn and is_minatar else ())
+        row += [f"~{x:g}" if x is not None else "-" for x in vals]
         lines.append("| " + " | ".join(row) + " |")
     lines += [
         "",
         f"Ours: **train / eval** (see Protocol), mean ± SE over {seeds} seeds, budget `{budget}` (preset "
-        f"`{b.preset}`). The paper's columns: its curves (training returns) read at the same step count.",
+        f"`{b.preset}`). The paper's columns: its curves (training returns) read at "
+        + ("its full budget (5M MinAtar, 1M classic)." if pqn else "the same step count."),
         "",
         "| run | seeds | env steps | train: mean ± SE | train IQM [95% CI] | train per seed | eval: mean ± SE "
         "| eval per seed | greedy | target (train) | wall (all sittings) | env steps/s |",
@@ -280,7 +287,7 @@ def experiment_section(root: Path, name: str, budget: str, figures: list[str]) -
         s = rec.summary
         tr = train_return(rec)
         a, t = aggregate(s["final_return"]), aggregate(tr)
-        goal = paper.target(g, int(s["total_steps"]), rec.config["agent"])
+        goal = paper.target(g, int(s["total_steps"]), rec.config["agent"], rec.config.get("learner", "replay"))
         met = "-" if goal is None else f"{goal:g}: " + ("met" if t.mean >= goal else f"missed by {goal - t.mean:.1f}")
         greedy = _fmt(float(np.mean(s["greedy_return"]))) if s.get("greedy_return") else "-"
         lines.append(
@@ -308,7 +315,7 @@ def experiment_section(root: Path, name: str, budget: str, figures: list[str]) -
                 state = rec.diverged
             else:
                 state = f"partial, {rec.steps_done:,} of {total:,} steps"
-            steps = b.steps_for(g)
+            steps = b.steps_for(g, exp.learner)
             left = 1 - (rec.steps_done / steps if rec and not rec.diverged else 0)
             eta = ""
             if v in rates:
@@ -389,7 +396,8 @@ def write_report(root: Path = DEFAULT_ROOT, md_path: Path | None = None) -> Path
                 continue
             figs = []
             png = root / f"{name}-{budget}.png"
-            if plot_curves(runs, exp.games, exp.variants, png, f"{name} ({budget} budget): training return"):
+            title = f"{name} ({budget} budget): training return"
+            if plot_curves(runs, exp.games, exp.variants, png, title, exp.learner):
                 figs.append(os.path.relpath(png, md_path.parent))
             if exp.per_cell_games:
                 pc = root / f"{name}-{budget}-per-cell.png"

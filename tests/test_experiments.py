@@ -247,6 +247,33 @@ def test_paper_values_are_read_at_the_budget_step_counts():
         assert ref.source, (task, steps)
 
 
+def test_pqn_experiment_runs_at_pqns_budget_beside_the_papers_full_budget(tiny_root, tmp_path):
+    """learner=pqn's runs take PQN's steps (10M MinAtar, 500k classic) and are set beside the
+    paper's replay curves at its full budget (5M, 1M), not at their own step count."""
+    import shutil
+
+    from experiments import paper
+
+    over = run_overrides(runs_of("pqn", "cpu", games=["asterix"], variants=["ad-pqn"])[0])
+    assert (over["learner"], over["agent"], over["total_steps"]) == ("pqn", "ad", 10_000_000)
+    cfg = make_config(over)
+    assert (cfg.num_envs, cfg.rollout_steps, cfg.optimizer) == (128, 32, "radam")  # PQN's, not the preset's
+    assert run_overrides(runs_of("pqn-classic", "cpu", games=["acrobot"])[0])["total_steps"] == 500_000
+    assert paper.target("asterix", 10_000_000, "ad", "pqn") == 22.0  # the paper's AD at 5M
+    assert paper.target("asterix", 10_000_000, "dqn", "pqn") is None
+    assert paper.reference_for("breakout", 10_000_000, "pqn").ad == 28.0
+    # the report: a finished run filed as pqn-classic's (the tiny cartpole-lf run, relabelled)
+    src = exprun.run_dir(tiny_root, RunSpec("cartpole", "lf", "tiny"))
+    dst = exprun.run_dir(tmp_path, RunSpec("cartpole", "lf-pqn", "tiny"))
+    shutil.copytree(src, dst)
+    config = json.loads((dst / "config.json").read_text())
+    (dst / "config.json").write_text(json.dumps(dict(config, learner="pqn")))
+    lines = report.experiment_section(tmp_path, "pqn-classic", "tiny", [])
+    assert "| game | steps | lf-pqn | ad-pqn | dqn-pqn | paper AD (full budget) | paper DQN (full budget) |" in lines
+    assert next(x for x in lines if x.startswith("| CartPole | 3k |")).endswith("| ~500 | - |")
+    assert "| 450: " in next(x for x in lines if x.startswith("| cartpole-lf-pqn |"))
+
+
 def test_train_return_of_a_run_without_it_comes_from_its_metrics(tmp_path):
     """Runs that predate the metric get it from metrics.csv, exactly as lfjax.run computes it."""
     rows = []
