@@ -232,3 +232,18 @@ def test_zero_context_init_starts_as_the_context_free_net(attention):
     # cell 0's rows for h_{t-1}^1 (5:13) and h_{t-1}^0 (13:29) are zero but learn
     assert np.abs(np.asarray(g["w_in"][0, 5:29])).sum() > 0
     np.testing.assert_array_equal(np.asarray(params["w_in"][0, 5:29]), 0.0)
+
+
+@pytest.mark.parametrize("batch", [(), (7,), (3, 5)])
+def test_dense_equals_the_plain_matmul_with_its_gradients(batch):
+    from lfjax.kernels.dense import dense
+
+    x = jax.random.normal(jax.random.key(0), (*batch, 6))
+    w = jax.random.normal(jax.random.key(1), (6, 4))
+    ct = jax.random.normal(jax.random.key(2), (*batch, 4))
+    out, vjp = jax.vjp(dense, x, w)
+    ref, vjp_ref = jax.vjp(lambda a, b: a @ b, x, w)
+    np.testing.assert_allclose(out, ref, rtol=1e-6, atol=1e-6)
+    for g, g_ref in zip(jax.jit(vjp)(ct), vjp_ref(ct), strict=True):
+        assert g.shape == g_ref.shape
+        np.testing.assert_allclose(g, g_ref, rtol=1e-5, atol=1e-5)

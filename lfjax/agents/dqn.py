@@ -10,6 +10,7 @@ import jax.numpy as jnp
 
 from lfjax.agents.base import Agent, UpdateMetrics, apply_updates, count_params, make_optimizer
 from lfjax.kernels import losses
+from lfjax.kernels.dense import dense, dense_dot_general
 from lfjax.kernels.replay import Transition
 
 
@@ -21,10 +22,10 @@ class MLP(nn.Module):
     @nn.compact
     def __call__(self, x):
         for w in self.widths:
-            x = nn.relu(nn.Dense(w)(x))
+            x = nn.relu(nn.Dense(w, dot_general=dense_dot_general)(x))
             if self.layer_norm:
                 x = nn.LayerNorm(epsilon=1e-6)(x)
-        return nn.Dense(self.num_actions)(x)
+        return nn.Dense(self.num_actions, dot_general=dense_dot_general)(x)
 
 
 class PatchConv3x3(nn.Module):
@@ -46,7 +47,7 @@ class PatchConv3x3(nn.Module):
         h, w = x.shape[-3] - 2, x.shape[-2] - 2
         # (i, j, c) order of the concatenated patch = the kernel's row-major order
         patches = jnp.concatenate([x[..., i : i + h, j : j + w, :] for i in range(3) for j in range(3)], axis=-1)
-        return patches @ kernel.reshape(9 * c, self.features) + bias
+        return dense(patches, kernel.reshape(9 * c, self.features)) + bias
 
 
 class MinAtarQNet(nn.Module):
@@ -60,8 +61,8 @@ class MinAtarQNet(nn.Module):
         x = x.reshape(x.shape[:-1] + tuple(self.obs_shape))
         x = nn.relu(PatchConv3x3(16, name="Conv_0")(x))
         x = x.reshape(x.shape[:-3] + (-1,))
-        x = nn.relu(nn.Dense(128)(x))
-        return nn.Dense(self.num_actions)(x)
+        x = nn.relu(nn.Dense(128, dot_general=dense_dot_general)(x))
+        return nn.Dense(self.num_actions, dot_general=dense_dot_general)(x)
 
 
 def mlp_num_params(obs_dim: int, widths: Sequence[int], num_actions: int) -> int:

@@ -113,7 +113,7 @@ def cell_targets(params, target_params, spec: NetSpec, ctx_t: Context, batch: Tr
 
 def cell_loss(p_l, u_l, a_tm1, y_l, mask_l, cell: CellSpec, loss_kind: str):
     """Cell l's local loss: ``u_l [B, D_in]``, ``a_tm1 [B]``, ``y_l [B]``, ``mask_l [W]``."""
-    q_tm1 = jax.vmap(lambda u: cell_apply(p_l, u, cell, mask_l)[1])(u_l)  # [B, A]
+    q_tm1 = cell_apply(p_l, u_l, cell, mask_l)[1]  # [B, A]
     td = jax.vmap(losses.td_error)(q_tm1, a_tm1, y_l)
     q_taken = jnp.take_along_axis(q_tm1, a_tm1[:, None], axis=1)[:, 0]
     return jnp.mean(losses.td_loss(td, loss_kind)), jnp.mean(q_taken)
@@ -189,7 +189,7 @@ def fused_forward(params, spec: NetSpec, x_t, ctx: Context):
         u_l = jax.vmap(partial(cell_input, spec, l))(x_t, below, ctx.h)  # [B, D_in(l)], constants
 
         def fwd(p, u_l=u_l):
-            h, q = jax.vmap(partial(cell_apply, p, spec=spec.cell))(u_l)
+            h, q = cell_apply(p, u_l, spec.cell)
             return q, h  # h is aux: it feeds other cells only through stop_gradient
 
         q_l, vjp_l, h_l = jax.vjp(fwd, p_l, has_aux=True)

@@ -1,6 +1,7 @@
 """LF and AD cells as pure functions (DESIGN 1.1, 1.2).
 
-One cell, unbatched: ``u [D_in] -> (h [W], q [A])``. Batch with ``jax.vmap``.
+One cell: ``u [..., D_in] -> (h [..., W], q [..., A])``; leading axes of ``u``
+are batch axes.
 
 Parameters may be *padded*: a network stacks its cells with a leading layer
 axis, so every cell's arrays take the widest shapes (``D_in_max``,
@@ -18,6 +19,8 @@ from typing import NamedTuple
 import chex
 import jax
 import jax.numpy as jnp
+
+from lfjax.kernels.dense import dense
 
 LN_EPS = 1e-6  # DESIGN 1.2: LayerNorm epsilon
 STD_EPS = 1e-6  # DESIGN 1.2: row standardisation of the attention weights
@@ -145,23 +148,29 @@ def standardise_rows(w: jax.Array, mask: jax.Array) -> jax.Array:
 
 
 def cell_apply(p: dict, u: jax.Array, spec: CellSpec, out_mask: jax.Array | None = None) -> tuple[jax.Array, jax.Array]:
-    """One cell at one time step.
+    """One cell at one time step, for one input or a batch of them.
 
     Args:
       p: the cell's parameters (padded or not).
-      u: ``[D_in]`` the cell's input, already concatenated (and zero-padded).
+      u: ``[..., D_in]`` the cell's input, already concatenated (and zero-padded);
+        leading axes are batch axes.
       spec: static cell description.
       out_mask: ``[W]`` 1.0 for real units, 0.0 for padding; None = all real.
 
     Returns:
-      h: ``[W]`` hidden activations; q: ``[A]`` this cell's Q-values.
+      h: ``[..., W]`` hidden activations; q: ``[..., A]`` this cell's Q-values.
+
+    Every matmul is :func:`lfjax.kernels.dense.dense` (its weight gradient on
+    XLA CPU's fast path); a batch is taken natively, so that one ``[B, D]`` input
+    makes one such matmul.
     """
     d_in, width = p["w_in"].shape
-    chex.assert_shape(u, (d_in,))
+    chex.assert_axis_dimension(u, -1, d_in)
+    batch = u.shape[:-1]
     mask = jnp.ones((width,), jnp.float32) if out_mask is None else out_mask
     chex.assert_shape(mask, (width,))
 
-    h = jax.nn.relu(u @ p["w_in"] + p["b_in"])
+    h = jax.nn.relu(dense(u, p["w_in"]) + p["b_in"])
     if spec.layer_norm:
         h = layer_norm(h, mask, p["ln_scale"], p["ln_bias"])
     h = h * mask
@@ -173,18 +182,18 @@ def cell_apply(p: dict, u: jax.Array, spec: CellSpec, out_mask: jax.Array | None
         # read it strided and a transposed copy of w_q was made every update
         # (python -m benchmarks.profile_update; same numbers to float rounding).
         n_a, w_out = p["w_q"].shape[1:]
-        w = jnp.tanh((h @ p["w_q"].reshape(width, n_a * w_out)).reshape(n_a, w_out) + p["b_q"])
+        w = jnp.tanh(dense(h, p["w_q"].reshape(width, n_a * w_out)).reshape(*batch, n_a, w_out) + p["b_q"])
     else:
         # AD: per-head query/key from the cell input; W = z2^T z1 summed over heads.
         # (as 2-D matmuls, for the gradient's layout: see the LF heads above)
         _, n_h, w_z = p["w_z1"].shape
-        z1 = (u @ p["w_z1"].reshape(d_in, n_h * w_z)).reshape(n_h, w_z)
-        z2 = (u @ p["w_z2"].reshape(d_in, n_h * spec.num_actions)).reshape(n_h, spec.num_actions)
-        w = jnp.tanh(standardise_rows(jnp.einsum("ha,hw->aw", z2, z1), mask))
-    q = (w * mask) @ h
+        z1 = dense(u, p["w_z1"].reshape(d_in, n_h * w_z)).reshape(*batch, n_h, w_z)
+        z2 = dense(u, p["w_z2"].reshape(d_in, n_h * spec.num_actions)).reshape(*batch, n_h, spec.num_actions)
+        w = jnp.tanh(standardise_rows(jnp.einsum("...ha,...hw->...aw", z2, z1), mask))
+    q = jnp.einsum("...aw,...w->...a", w * mask, h)
     if spec.scaled_q:
         q = q * jax.lax.rsqrt(jnp.sum(mask))
     if spec.q_scale:
         q = q * jnp.exp(p["q_log_scale"])
-    chex.assert_shape(q, (spec.num_actions,))
+    chex.assert_shape(q, (*batch, spec.num_actions))
     return h, q
