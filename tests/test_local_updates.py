@@ -139,3 +139,26 @@ def test_fused_update_equals_vmapped_update(case):
     assert any(np.any(np.asarray(p_f[k] != params[k])) for k in params)
     # the padding is still exactly zero
     np.testing.assert_array_equal(np.asarray(p_f["w_in"])[2][:, 3:], 0.0)
+
+
+@pytest.mark.parametrize("agent", ["lf", "ad"])
+def test_a_net_without_context_samples_single_steps_with_the_same_numbers(agent):
+    """forward_connections=false recurrent=false: no cell reads the past, so a burn-in
+    would run the stack over 10 steps for nothing: the agent samples single steps
+    (nothing stored, nothing burnt in), and its inputs and targets are the burn-in's."""
+    from lfjax.agents import make_agent
+    from lfjax.envs import make_env
+
+    case = dict(agent=agent, context="burn_in", context_len=3, forward_connections=False, recurrent=False)
+    cfg, spec, params, target, batch = setup(case)
+    assert not spec.has_context and lf.context_mode(cfg, spec) == "none"
+    a = make_agent(cfg, make_env(cfg.env))
+    assert (a.seq_len, a.context_shape) == (1, None)
+    burnt = lf.prepare(params, target, spec, batch, 0.99, True, "burn_in")
+    last = jax.tree.map(lambda x: x[:, -1:], batch)
+    single = lf.prepare(params, target, spec, last, 0.99, True, "none")
+    for x, y in zip(burnt, single, strict=True):
+        np.testing.assert_allclose(x, y, rtol=1e-6, atol=1e-6)
+    # a net that does read the past keeps its context mode
+    cfg_ctx, spec_ctx, *_ = setup(dict(case, forward_connections=True))
+    assert lf.context_mode(cfg_ctx, spec_ctx) == "burn_in"

@@ -50,7 +50,7 @@ def lf_accounting(cfg, obs_dim: int, num_actions: int) -> Accounting:
     # target pass at s_{t+1} (+ online pass with double Q), then per cell:
     # the local forward and its weight gradients (no input gradients).
     inputs_pass = sum(a for a, _ in per_cell)
-    burn = cfg.context_len * inputs_pass if cfg.context == "burn_in" else 0
+    burn = cfg.context_len * inputs_pass if lf_agent.context_mode(cfg, spec) == "burn_in" else 0
     per_sample = burn + inputs_pass + fwd * (2 if cfg.double_q else 1) + 2 * fwd
     if cfg.learner == "pqn":  # targets come from the rollout's own forward (not counted here)
         burn, per_sample = 0, inputs_pass + 2 * fwd

@@ -81,7 +81,10 @@ def num_params(spec: NetSpec) -> int:
 
 
 def sampled_context(params, spec: NetSpec, batch: Transition, mode: str) -> Context:
-    """h_{t-1} for the last step of each sampled window: ``[B, L, W_max]``."""
+    """h_{t-1} for the last step of each sampled window: ``[B, L, W_max]``
+    (``mode`` ``none``: a net that reads no context, zeros that no cell reads)."""
+    if mode == "none":
+        return Context(h=jnp.zeros((batch.obs.shape[0], spec.num_cells, spec.w_max), jnp.float32))
     if mode == "stored":
         h = batch.context[:, -1].astype(jnp.float32)
     else:
@@ -276,6 +279,11 @@ def network_losses(
 # ---------------------------------------------------------------------------
 
 
+def context_mode(cfg, spec: NetSpec) -> str:
+    """How a sampled transition gets h_{t-1}: ``cfg.context``, or ``none`` where no cell reads it."""
+    return cfg.context if spec.has_context else "none"
+
+
 def layout_of(cfg) -> str:
     """The parameter layout an update needs (:mod:`lfjax.kernels.network`)."""
     return "stacked" if cfg.layer_update == "vmap" else "cells"
@@ -284,7 +292,9 @@ def layout_of(cfg) -> str:
 def make_lf_agent(cfg, obs_dim: int, num_actions: int) -> Agent:
     spec = net_spec(cfg, obs_dim, num_actions)
     opt = make_optimizer(cfg)
-    mode = cfg.context
+    # A net without a context (forward_connections=false recurrent=false) neither
+    # stores one in the replay nor burns one in: its samples are single steps.
+    mode = context_mode(cfg, spec)
     layout = layout_of(cfg)
 
     def act(params, ctx: Context, obs):
@@ -353,7 +363,7 @@ def make_lf_agent(cfg, obs_dim: int, num_actions: int) -> Agent:
         init_opt=jax.vmap(opt.init) if stacked else (lambda params: tuple(opt.init(p_l) for p_l in params)),
         update=update_vmap if stacked else update_cells,
         context_shape=(spec.num_cells, spec.w_max) if mode == "stored" else None,
-        seq_len=1 if mode == "stored" else cfg.context_len + 1,
+        seq_len=cfg.context_len + 1 if mode == "burn_in" else 1,
         num_params=num_params(spec),
         fit=fit,
     )

@@ -63,6 +63,12 @@ class NetSpec(NamedTuple):
         return sum(n for _, n in self.input_parts(l))
 
     @property
+    def has_context(self) -> bool:
+        """Whether any cell reads the past (forward connections into a cell below the
+        top, or the recurrent own h_{t-1}): without, a sample needs no context."""
+        return self.recurrent or (self.forward and self.num_cells > 1)
+
+    @property
     def d_in_max(self) -> int:
         return max(self.input_dim(l) for l in range(self.num_cells))
 
