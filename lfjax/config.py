@@ -294,19 +294,25 @@ _CLASSIC = dict(
     act_on="mean",  # as on MinAtar (see _CPU_LF)
     layer_update="fused",
 )
-# The cells' context by burn-in, as the AD reference: re-run the network over the 10
-# steps before each sampled one. The stored acting-time context, on average 6k updates
-# old when sampled from a 50k replay (N / (2 train_every)), kept LF at 182 / 107 on CartPole (seeds 0, 1, 200k, training
-# return); burn-in gave 307 / 494 there (eval 470 against 269 / 194) and -98 / -191 on
-# Acrobot (against -112 / -137): `experiments.sweeps classic-context`, FINDINGS.md s. 3.
-_CLASSIC_CONTEXT = dict(context="burn_in", context_len=10)
+# No temporal context on classic control: the cells read neither h_{t-1}^{l+1} (forward
+# connections) nor their own h_{t-1} (AD's recurrence). A departure from the published
+# model (preset=paper keeps it), measured: with a context the cells missed Acrobot and
+# MountainCar however it was computed (stored: lf -114.5 on Acrobot; burn-in 10: lf
+# -106.6, ad -268.8; burn-in 30: lf -109.8; lf on MountainCar -200, never at the flag)
+# and however its weights started (context_init=zero: ad -188 / -130, block: -340 / -194),
+# and without one lf met CartPole (459 / 492), Acrobot (-73.8 / -77.5) and MountainCar
+# (-105.8 / -106.6), ad Acrobot (-76.4 / -76.0), at about half the update cost (a sample
+# is one step: nothing stored, nothing burnt in). The observation there is the whole
+# state, so the past has nothing to add that the input lacks (`python -m
+# experiments.sweeps classic-context`, 2 seeds, training return; FINDINGS.md s. 3).
+_NO_CONTEXT = dict(forward_connections=False, recurrent=False)
 _CPU_CLASSIC: dict[str, dict] = {
     # Unscaled Q here: CartPole's values reach ~100, which a scaled cell (|Q| ~ sqrt(W) at
     # unit LayerNorm scale) must grow its scale for; 2 seeds, 200k: training return 202.9
     # scaled against 212.2 unscaled, lower at 50k-150k (`experiments.sweeps classic-preset`).
-    "lf": dict(_CLASSIC, **_CLASSIC_CONTEXT, layer_norm=True, scaled_q=False),
-    # AD keeps its own cell (LayerNorm on) and, as on MinAtar, narrower cells
-    "ad": dict(_CLASSIC, **_CLASSIC_CONTEXT, layers=(64, 48, 48), layer_update="loop"),
+    "lf": dict(_CLASSIC, **_NO_CONTEXT, layer_norm=True, scaled_q=False),
+    # AD keeps its own cell (LayerNorm, input skip, 8-head weights) and, as on MinAtar, narrower cells
+    "ad": dict(_CLASSIC, **_NO_CONTEXT, layers=(64, 48, 48), layer_update="loop"),
     "dqn": dict(_CLASSIC),
     "dqn_minatar": {},  # needs an image: refused on classic control
 }

@@ -24,6 +24,10 @@ def tiny_cfg(**kw):
         eval_max_steps=50,
         progress=False,
         preset="cpu",
+        # the published wiring (the classic cpu preset drops the context): the tests on
+        # cartpole exercise the context (forward connections, and AD's recurrence)
+        forward_connections=True,
+        recurrent=kw.get("agent", "lf") == "ad",
     )
     base.update(kw)
     return make_config(base)

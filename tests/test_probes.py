@@ -91,7 +91,7 @@ def test_replay_stores_final_observation_and_terminated():
 
 
 def test_context_resets_at_episode_start():
-    cfg = tiny_cfg(agent="lf", context="stored", **PROBE_CFG)  # the classic preset burns in
+    cfg = tiny_cfg(agent="lf", context="stored", **PROBE_CFG)  # the stored context, explicitly
     spec = probe_spec(TwoStepChain(), max_steps=100)
     t = make_trainer(cfg, spec)
     ts, _ = t.warmup_chunk(t.init(jax.random.key(0)), 0)

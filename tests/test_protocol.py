@@ -66,6 +66,11 @@ def test_presets_are_picked_by_task_family_and_overridden_by_keys():
     assert classic["cartpole"].num_envs == preset_overrides("lf", "cpu", "classic")["num_envs"] != 16
     assert minatar["breakout"].num_envs == PRESET_OVERRIDES[("lf", "cpu")]["num_envs"] == 16
     assert classic["cartpole"].layer_norm and minatar["breakout"].layer_norm  # the stability fix, both families
+    # classic control reads no temporal context (the published wiring stays on MinAtar and preset=paper)
+    ad_classic, ad_minatar = make_config(env="acrobot", agent="ad"), make_config(env="breakout", agent="ad")
+    assert not (classic["acrobot"].forward_connections or ad_classic.forward_connections or ad_classic.recurrent)
+    assert minatar["breakout"].forward_connections and ad_minatar.forward_connections and ad_minatar.recurrent
+    assert make_config(env="cartpole", agent="ad", preset="paper").recurrent
     assert make_config(env="cartpole", agent="lf", num_envs=8).num_envs == 8  # a key always wins
     assert make_config(env="cartpole", agent="lf", preset="paper").num_envs == 1  # the paper preset is not per family
 
