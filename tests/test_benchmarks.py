@@ -114,3 +114,32 @@ def test_profile_update_reads_the_ops_back():
     assert any(name.endswith("dot_general") for name in res["names"].values())
     md = report(res, top=5)
     assert "ops per update" in md and "| kind | ops per update | ms per update |" in md
+
+
+def test_pqn_benchmark_rows_and_ratios():
+    """benchmarks.pqn's rows (PQN's settings, one update per rollout, the replay preset
+    beside) and its table; the timing loop is throughput's (test_throughput_quick)."""
+    from benchmarks.pqn import configs, render_md
+
+    labelled = configs("breakout", quick=False)
+    labels = [label for label, _ in labelled]
+    assert labels[:2] == ["pqn lf", "pqn lf, 1 update per rollout"] and "replay dqn (cpu preset)" in labels
+    cfg = dict(labelled)
+    assert (cfg["pqn ad"].num_envs, cfg["pqn ad"].rollout_steps, cfg["pqn ad"].num_epochs) == (128, 32, 2)
+    one = cfg["pqn dqn, 1 update per rollout"]
+    assert (one.learner, one.num_epochs * one.num_minibatches) == ("pqn", 1)
+    assert cfg["replay lf (cpu preset)"].learner == "replay"
+
+    def row(label, sps):
+        return dict(env="breakout", label=label, num_envs=128, layers=[128, 64, 64], env_steps_per_s=sps)
+
+    res = dict(
+        meta=dict(host="h", cpu_count=2, device="cpu", jax="x", date="d", quick=False),
+        rows=[row("pqn lf", 20_000.0), row("pqn dqn", 25_000.0), row("replay lf (cpu preset)", 2_000.0)],
+    )
+    md = render_md(res, "r.json")
+    assert "| breakout | pqn lf | 128 | [128, 64, 64] | 20,000 | 8.3 min |" in md
+    assert (
+        "pqn lf / pqn dqn (backprop, matched MLP): 0.80x" in md
+        and "pqn lf / replay lf, env steps per second: 10.0x" in md
+    )
