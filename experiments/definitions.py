@@ -161,12 +161,12 @@ EXPERIMENTS = {
     ),
     "context": Experiment(
         "context",
-        ("cartpole",),
+        ("asterix", "breakout"),
         ("ad", "ad-burnin"),
-        "AD with stored activations (lfjax's default) against the reference's burn-in of 10 steps, on CartPole:"
-        " the return side by side. The ad run is classic's, from an earlier sitting that shared the cores with"
-        " other runs, so the wall times are not comparable; the speed of the two is measured side by side in"
-        " benchmarks/RESULTS.md (the anchors)",
+        "AD with stored activations (the MinAtar cpu preset's context) against the reference's burn-in of 10"
+        " steps, on two MinAtar games, 5 seeds: the return side by side (the wall time of each run in its row)."
+        " Classic control is not here: its cpu preset reads no context (FINDINGS s.3)",
+        min_seeds=5,
     ),
 }
 
