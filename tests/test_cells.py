@@ -225,10 +225,11 @@ def test_zero_context_init_starts_as_the_context_free_net(attention):
     x = jax.random.normal(jax.random.key(4), (5,))
     ctx_a = Context(h=jnp.zeros((3, 16)))
     ctx_b = Context(h=jax.random.normal(jax.random.key(5), (3, 16)))
-    out_a, out_b = network_step(params, spec, ctx_a, x), network_step(params, spec, ctx_b, x)
+    step = jax.jit(lambda p, ctx: network_step(p, spec, ctx, x))  # one compile, not op by op
+    out_a, out_b = step(params, ctx_a), step(params, ctx_b)
     np.testing.assert_allclose(out_a.q, out_b.q, rtol=1e-6, atol=1e-6)
     np.testing.assert_allclose(out_a.h, out_b.h, rtol=1e-6, atol=1e-6)
-    g = jax.grad(lambda p: network_step(p, spec, ctx_b, x).q[0].sum())(params)
+    g = jax.jit(jax.grad(lambda p: step(p, ctx_b).q[0].sum()))(params)
     # cell 0's rows for h_{t-1}^1 (5:13) and h_{t-1}^0 (13:29) are zero but learn
     assert np.abs(np.asarray(g["w_in"][0, 5:29])).sum() > 0
     np.testing.assert_array_equal(np.asarray(params["w_in"][0, 5:29]), 0.0)
