@@ -114,7 +114,12 @@ class Experiment:
     min_seeds: int = 0
     # evaluations along each run (``eval_every`` = steps / eval_points; evals.csv), 0: none
     eval_points: int = 0
-    learner: str = "replay"  # every variant's (the budget's steps and the paper's columns follow it)
+
+    @property
+    def learner(self) -> str:
+        """Its variants' learner (one for all: the budget's steps and the paper's columns follow it)."""
+        (learner,) = {variant_learner(v) for v in self.variants}
+        return learner
 
 
 EXPERIMENTS = {
@@ -149,7 +154,6 @@ EXPERIMENTS = {
         " no replay, no target network) on the five games x {lf, ad, the matched MLP}, at PQN's 10M steps. The"
         " paper's columns are its replay AD and DQN at their full 5M steps (the replay-free learner's target);"
         " gymnax PPO at 10M beside them",
-        learner="pqn",
     ),
     "pqn-classic": Experiment(
         "pqn-classic",
@@ -157,7 +161,6 @@ EXPERIMENTS = {
         ("lf-pqn", "ad-pqn", "dqn-pqn"),
         "The replay-free learner on classic control (PQN's CartPole settings: 32 envs x 64 steps, 500k steps)"
         " x {lf, ad, the matched MLP}; the paper's columns are its replay curves at 1M steps",
-        learner="pqn",
     ),
     "context": Experiment(
         "context",

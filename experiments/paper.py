@@ -64,10 +64,15 @@ def full_budget(task: str) -> int:
     return 1_000_000 if task in CLASSIC_TARGETS else 5_000_000
 
 
+def reference_steps(task: str, steps: int, learner: str = "replay") -> int:
+    """Where the paper is read for a run of ``steps``: the replay learner at the same step
+    count; the replay-free learner (PQN's budget, 10M) at the paper's full budget."""
+    return full_budget(task) if learner == "pqn" else steps
+
+
 def reference_for(task: str, steps: int, learner: str = "replay") -> Reference | None:
-    """What a run of ``learner`` is set beside: the replay learner, the paper at the same step
-    count; the replay-free learner (PQN's budget, 10M), the paper at its full budget."""
-    return reference(task, full_budget(task) if learner == "pqn" else steps)
+    """The published values a run of ``learner`` is set beside (:func:`reference_steps`)."""
+    return reference(task, reference_steps(task, steps, learner))
 
 
 def target(task: str, steps: int, agent: str, learner: str = "replay") -> float | None:
@@ -76,7 +81,7 @@ def target(task: str, steps: int, agent: str, learner: str = "replay") -> float 
     if learner == "pqn":
         if task in CLASSIC_TARGETS:
             return CLASSIC_TARGETS[task] if agent in ("lf", "ad") else None
-        ref = reference(task, full_budget(task))
+        ref = reference_for(task, steps, learner)
         return ref.ad if ref is not None and agent in ("lf", "ad") else None
     if task in CLASSIC_TARGETS:
         return CLASSIC_TARGETS[task] if agent in ("lf", "ad", "dqn") else None

@@ -147,9 +147,9 @@ def plot_curves(runs: dict, games, variants, path: Path, title: str, learner: st
                 a = aggregate(rec.summary["final_return"])
                 ax.errorbar([steps[-1]], [a.mean], yerr=[0 if np.isnan(a.se) else a.se], fmt="o", color=colors[v], ms=4)
         at = max((int(r.config["total_steps"]) for r in (runs.get((g, v)) for v in variants) if r), default=0)
-        ref = paper.reference_for(g, at, learner)
+        ref_at = paper.reference_steps(g, at, learner)
+        ref = paper.reference(g, ref_at)
         if ref is not None:
-            ref_at = paper.full_budget(g) if learner == "pqn" else at
             for val, mk, lab in ((ref.ad, "*", "paper AD"), (ref.dqn, "x", "paper DQN")):
                 if val is not None:
                     ax.plot([ref_at], [val], mk, color="black", ms=8, label=f"{lab} at {ref_at // 1000:,}k")

@@ -259,6 +259,13 @@ def test_pqn_experiment_runs_at_pqns_budget_beside_the_papers_full_budget(tiny_r
     cfg = make_config(over)
     assert (cfg.num_envs, cfg.rollout_steps, cfg.optimizer) == (128, 32, "radam")  # PQN's, not the preset's
     assert run_overrides(runs_of("pqn-classic", "cpu", games=["acrobot"])[0])["total_steps"] == 500_000
+    from experiments.definitions import EXPERIMENTS
+
+    # an experiment's learner is its variants' one, and each has exactly one
+    assert {n: e.learner for n, e in EXPERIMENTS.items() if e.learner == "pqn"} == dict(
+        pqn="pqn", **{"pqn-classic": "pqn"}
+    )
+    assert EXPERIMENTS["classic"].learner == "replay"
     assert paper.target("asterix", 10_000_000, "ad", "pqn") == 22.0  # the paper's AD at 5M
     assert paper.target("asterix", 10_000_000, "dqn", "pqn") is None
     assert paper.reference_for("breakout", 10_000_000, "pqn").ad == 28.0

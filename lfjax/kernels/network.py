@@ -27,6 +27,9 @@ import numpy as np
 
 from lfjax.kernels.cells import CellSpec, cell_apply, init_cell, pad_cell, unpad_cell
 
+# the input blocks that read the past (NetSpec.input_parts' names)
+CONTEXT_BLOCKS = ("above_tm1", "own_tm1")
+
 
 class NetSpec(NamedTuple):
     """Static (hashable) description of the stack."""
@@ -64,9 +67,9 @@ class NetSpec(NamedTuple):
 
     @property
     def has_context(self) -> bool:
-        """Whether any cell reads the past (forward connections into a cell below the
-        top, or the recurrent own h_{t-1}): without, a sample needs no context."""
-        return self.recurrent or (self.forward and self.num_cells > 1)
+        """Whether any cell's input has a block that reads the past: without, a
+        sample needs no context."""
+        return any(name in CONTEXT_BLOCKS for l in range(self.num_cells) for name, _ in self.input_parts(l))
 
     @property
     def d_in_max(self) -> int:
@@ -108,9 +111,6 @@ def init_network(key: jax.Array, spec: NetSpec, layout: str = "stacked") -> dict
     if layout != "stacked":
         raise ValueError(f"layout={layout!r}; accepted: {', '.join(LAYOUTS)}")
     return stack_cells(cells, spec)
-
-
-CONTEXT_BLOCKS = ("above_tm1", "own_tm1")
 
 
 def input_row_scale(spec: NetSpec, l: int) -> np.ndarray:
