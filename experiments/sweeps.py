@@ -118,6 +118,16 @@ SWEEPS = {
             "ad-burnin-te4": dict(agent="ad", **_BURN_IN, train_every=4),
             # and 4x ad-burnin's updates at the same samples per env step (batch 32 every 2)
             "ad-burnin-b32-te2": dict(agent="ad", **_BURN_IN, batch_size=32, train_every=2, target_update_every=1000),
+            # ad-cpu (the stored context: burn-in's gain was within seed noise at 2x the cost) one
+            # setting at a time toward the AD reference's released script. Its target copy every
+            # 1000 env steps (125 updates per target period here, against ad-cpu's 500): more updates
+            # per target period raised every cell's Q and lowered the return (ad-burnin-te4)
+            "ad-cpu-target1000": dict(agent="ad", target_update_every=1000),
+            # its widths (~2.2x the MACs per sample of the cpu preset's [64, 48, 48])
+            "ad-cpu-wide": dict(agent="ad", layers=(128, 96, 96)),
+            # epsilon annealed over 500k env steps: the schedule the paper's 5M-step curves had at
+            # 1M (10% of 5M), where ours reaches its floor at 120k
+            "ad-cpu-eps500k": dict(agent="ad", eps_fraction=0.5),
         },
         curve_at=(100_000, 200_000, 300_000, 400_000, 500_000, 600_000, 1_000_000),
     ),

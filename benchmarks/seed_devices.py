@@ -1,0 +1,92 @@
+"""An experiment's seeds on one CPU device against one forced host device per seed.
+
+    python -m benchmarks.seed_devices [--env breakout] [--agent lf] [--seeds 3] [--chunks 3]
+
+The experiments run their seeds vmapped in one process (``num_seeds=3``). On
+one XLA CPU device that program runs as one stream of ops, and most of the
+cpu preset's ops are too small for XLA's intra-op threads, so a 2-core
+machine runs them on about one core. With forced host devices
+(``XLA_FLAGS=--xla_force_host_platform_device_count=N``) lfjax shards the run axis over N devices, and XLA runs
+the N shards' programs side by side. This times the cpu preset's train
+chunks (after warm-up and compile) at ``devices=1`` and at one device per
+seed, one child process per device count (a process's device count is
+fixed when XLA starts), one after the other, and prints one JSON line:
+env steps per second of all seeds, and the ratio.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+
+
+def measure(env: str, agent: str, seeds: int, devices: int, chunks: int) -> dict:
+    import jax
+
+    from lfjax.config import make_config
+    from lfjax.drivers import driver
+
+    cfg = make_config(env=env, agent=agent, preset="cpu", num_seeds=seeds, devices=devices, progress=False)
+    s = driver.setup(cfg)
+    carry = driver.warm_up(s, driver.initial(s))
+    t0 = time.perf_counter()
+    carry, m = driver.step(s, carry)
+    jax.block_until_ready(m)
+    compile_s = time.perf_counter() - t0
+    times = []
+    for _ in range(chunks):
+        t0 = time.perf_counter()
+        carry, m = driver.step(s, carry)
+        jax.block_until_ready(m)
+        times.append(time.perf_counter() - t0)
+    med = sorted(times)[len(times) // 2]
+    return dict(
+        devices=devices,
+        runs=s.grid.num_runs,
+        env_steps_per_s=s.trainer.shape.chunk_steps * s.grid.num_runs / med,
+        chunk_s_median=med,
+        first_chunk_s_incl_compile=compile_s,
+    )
+
+
+def child(env: str, agent: str, seeds: int, devices: int, chunks: int) -> dict:
+    args = [sys.executable, "-m", "benchmarks.seed_devices", "--inner", str(devices)]
+    args += ["--env", env, "--agent", agent, "--seeds", str(seeds), "--chunks", str(chunks)]
+    flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={devices}".strip()
+    env_vars = dict(os.environ, XLA_FLAGS=flags, JAX_PLATFORMS="cpu")
+    res = subprocess.run(args, env=env_vars, capture_output=True, text=True)
+    if res.returncode != 0:
+        raise RuntimeError(f"seed_devices (devices={devices}) failed: {res.stderr[-2000:]}")
+    return json.loads(res.stdout.strip().splitlines()[-1])
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--env", default="breakout")
+    ap.add_argument("--agent", default="lf")
+    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--chunks", type=int, default=3)
+    ap.add_argument("--inner", type=int, default=0, help=argparse.SUPPRESS)
+    a = ap.parse_args(argv)
+    if a.inner:
+        print(json.dumps(measure(a.env, a.agent, a.seeds, a.inner, a.chunks)))
+        return 0
+    rows = [child(a.env, a.agent, a.seeds, d, a.chunks) for d in (1, a.seeds)]
+    out = dict(
+        env=a.env,
+        agent=a.agent,
+        seeds=a.seeds,
+        cpu_count=os.cpu_count(),
+        rows=rows,
+        speedup=rows[1]["env_steps_per_s"] / rows[0]["env_steps_per_s"],
+    )
+    print(json.dumps(out))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
