@@ -1,8 +1,11 @@
-"""``python -m experiments.run NAME budget=cpu|paper|tiny [games=a,b] [agents=x,y] [root=DIR]``
+"""``python -m experiments.run NAME budget=cpu|paper|tiny [games=a,b] [agents=x,y] [root=DIR] [cpu_devices=auto|N]``
 
 Runs every (game, variant) of experiment NAME that is not finished yet, one
 ``lfjax`` run per pair with all seeds vmapped in one jit, then rewrites the
-figures and RESULTS.md from whatever runs exist. Interrupt it at any time
+figures and RESULTS.md from whatever runs exist. ``cpu_devices``: the process
+splits the CPU into that many XLA devices and shards each run's seeds over
+them (``lfjax.drivers.sharding.split_cpu``); ``auto`` (the default) gives the
+most seeds of the runs to do, 1 keeps one device. Interrupt it at any time
 (Ctrl-C, or a crash): finished runs are never redone, an interrupted run
 resumes from its last full-state checkpoint (bit-exact, see lfjax.run).
 """
@@ -69,14 +72,33 @@ def _record_sitting(out: Path, started: float, from_step: int | None, finished: 
     atomic_write_text(path, json.dumps(sittings, indent=2))
 
 
-def run_one(spec: RunSpec, root: Path, progress: bool = True) -> dict:
-    """Train one (game, variant) unless already done; resume if interrupted before."""
+def split_cpu(choice: str, cfgs: list) -> int:
+    """``cpu_devices`` (``auto``: the most runs of any of ``cfgs``, where the backend has not
+    started yet, as in a process of its own) -> devices now visible."""
+    from lfjax.drivers import sharding
+    from lfjax.hyper import num_runs
+
+    if choice == "auto":
+        n = max((num_runs(c) for c in cfgs), default=1)
+    elif choice.isdigit() and int(choice) >= 1:
+        n = int(choice)
+    else:
+        raise ExperimentError(f"cpu_devices={choice!r}; accepted: auto or a positive count")
+    return sharding.split_cpu(n, strict=choice != "auto")
+
+
+def run_one(spec: RunSpec, root: Path, progress: bool = True, devices: int = 1) -> dict:
+    """Train one (game, variant) unless already done; resume if interrupted before.
+    ``devices``: those visible, over which its runs are sharded (as many as fill them evenly)."""
     from lfjax import run as lfrun
     from lfjax.config import make_config
+    from lfjax.drivers.sharding import devices_for
+    from lfjax.hyper import num_runs
     from lfjax.io.store import atomic_write_text
 
     out = run_dir(root, spec)
     cfg = make_config(run_overrides(spec), out=str(out), overwrite=True, progress=progress)
+    cfg = make_config(dict(cfg.to_dict(), devices=devices_for(num_runs(cfg), devices)))
     status = run_status(out)
     saved = out / "config.json"
     # through make_config, so that keys added to Config since the run started take their defaults
@@ -124,13 +146,16 @@ def run_one(spec: RunSpec, root: Path, progress: bool = True) -> dict:
 def parse_args(argv: list[str]) -> dict:
     if not argv or argv[0] not in EXPERIMENTS:
         raise ExperimentError(f"first argument: an experiment, one of {', '.join(EXPERIMENTS)}")
-    args = dict(name=argv[0], budget="cpu", games=None, agents=None, root=str(DEFAULT_ROOT), progress=True)
+    args = dict(
+        name=argv[0], budget="cpu", games=None, agents=None, root=str(DEFAULT_ROOT), progress=True, cpu_devices="auto"
+    )
+    keys = ", ".join(k for k in args if k != "name")
     for a in argv[1:]:
         if "=" not in a:
-            raise ExperimentError(f"argument {a!r} is not key=value (keys: budget, games, agents, root, progress)")
+            raise ExperimentError(f"argument {a!r} is not key=value (keys: {keys})")
         k, v = a.split("=", 1)
         if k not in args or k == "name":
-            raise ExperimentError(f"unknown key {k!r}; accepted: budget, games, agents, root, progress")
+            raise ExperimentError(f"unknown key {k!r}; accepted: {keys}")
         args[k] = v
     if args["budget"] not in BUDGETS:
         raise ExperimentError(f"budget={args['budget']!r}; accepted: {', '.join(BUDGETS)}")
@@ -144,7 +169,7 @@ def parse_args(argv: list[str]) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     from experiments import report
-    from lfjax.config import ConfigError
+    from lfjax.config import ConfigError, make_config
     from lfjax.run import Diverged
 
     argv = sys.argv[1:] if argv is None else argv
@@ -154,6 +179,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         args = parse_args(argv)
         specs = runs_of(args["name"], args["budget"], args["games"], args["agents"])
+        todo = [s for s in specs if run_status(run_dir(Path(args["root"]), s)) in ("new", "partial")]
+        devices = split_cpu(args["cpu_devices"], [make_config(run_overrides(s)) for s in todo])
     except (ExperimentError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -163,7 +190,7 @@ def main(argv: list[str] | None = None) -> int:
         for i, spec in enumerate(specs):
             print(f"experiments: [{i + 1}/{len(specs)}] {args['name']} {spec.name}", flush=True)
             try:
-                run_one(spec, root, progress=args["progress"])
+                run_one(spec, root, progress=args["progress"], devices=devices)
             except Diverged as e:  # one diverged run does not stop the sweep; RESULTS.md lists it
                 print(f"experiments: {spec.name} diverged: {e}", file=sys.stderr, flush=True)
                 rc = 3

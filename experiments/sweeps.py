@@ -9,7 +9,8 @@ recorded (``diverged.json``) and not rerun. ``report`` writes
 ``experiments/SWEEPS.md`` from whatever runs exist.
 
 Every run here is one command anyone can rerun; the table gives the exact
-overrides next to the results.
+overrides next to the results. ``cpu_devices=auto|N`` among the arguments: as
+in ``experiments.run`` (each run's seeds sharded over that many CPU devices).
 """
 
 from __future__ import annotations
@@ -320,10 +321,13 @@ def overrides(sweep: Sweep, run: str) -> dict:
     return dict(sweep.base, **sweep.runs[run], progress=False)
 
 
-def run_one(sweep: Sweep, run: str) -> str:
-    """Train one run unless it is done or diverged; returns its status afterwards."""
+def run_one(sweep: Sweep, run: str, devices: int = 1) -> str:
+    """Train one run unless it is done or diverged; returns its status afterwards.
+    ``devices``: those visible, over which its runs are sharded (as many as fill them evenly)."""
     from lfjax import run as lfrun
     from lfjax.config import make_config
+    from lfjax.drivers.sharding import devices_for
+    from lfjax.hyper import num_runs
     from lfjax.io.store import atomic_write_text
 
     out = run_dir(sweep.name, run)
@@ -333,6 +337,7 @@ def run_one(sweep: Sweep, run: str) -> str:
         return "diverged"
     resume = (out / "checkpoint" / "state.msgpack").is_file()
     cfg = make_config(overrides(sweep, run), out=str(out), overwrite=True)
+    cfg = make_config(dict(cfg.to_dict(), devices=devices_for(num_runs(cfg), devices)))
     if resume:
         cfg, _ = lfrun.resume_config({"resume": str(out)})
     out.mkdir(parents=True, exist_ok=True)
@@ -467,7 +472,8 @@ def write_report() -> Path:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from lfjax.config import ConfigError
+    from experiments.run import split_cpu
+    from lfjax.config import ConfigError, make_config
     from lfjax.run import graceful_stop_signals
 
     argv = sys.argv[1:] if argv is None else argv
@@ -478,16 +484,22 @@ def main(argv: list[str] | None = None) -> int:
         print(f"usage: python -m experiments.sweeps {{{'|'.join(SWEEPS)}}} [RUN ...] | report", file=sys.stderr)
         return 2
     sweep = SWEEPS[argv[0]]
-    runs = argv[1:] or list(sweep.runs)
+    choice = next((a.split("=", 1)[1] for a in argv[1:] if a.startswith("cpu_devices=")), "auto")
+    runs = [a for a in argv[1:] if not a.startswith("cpu_devices=")] or list(sweep.runs)
     bad = [r for r in runs if r not in sweep.runs]
     if bad:
         print(f"error: run {bad[0]!r} not in sweep {sweep.name!r}; accepted: {', '.join(sweep.runs)}", file=sys.stderr)
+        return 2
+    try:
+        devices = split_cpu(choice, [make_config(overrides(sweep, r)) for r in runs])
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
         return 2
     graceful_stop_signals()
     started = time.time()
     try:
         for run in runs:
-            print(f"sweeps: {sweep.name}/{run}: {run_one(sweep, run)}", flush=True)
+            print(f"sweeps: {sweep.name}/{run}: {run_one(sweep, run, devices)}", flush=True)
     except KeyboardInterrupt:
         print("sweeps: interrupted; rerun the same command to continue", file=sys.stderr)
         return 130

@@ -61,6 +61,11 @@ def sweep_points(cfg) -> list[dict]:
     return [dict(zip(names, vals, strict=True)) for vals in itertools.product(*(v for _, v in cfg.sweep))]
 
 
+def num_runs(cfg) -> int:
+    """Grid points x seeds, without touching the XLA backend (:func:`run_grid` does)."""
+    return len(sweep_points(cfg)) * cfg.num_seeds
+
+
 def run_grid(cfg) -> RunGrid:
     points = sweep_points(cfg)
     labels, point, seed, rows = [], [], [], []

@@ -25,3 +25,11 @@ if "LFJAX_TEST_CACHE" not in os.environ:
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.environ["LFJAX_TEST_CACHE"])
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
+
+# One CPU device in every test process, as the tests' expectations assume: start
+# the backend here, so that experiments' cpu_devices=auto (which splits the CPU only
+# where nothing has run on it yet) keeps it in the tests that call their main() in
+# process. The tests of the split itself run it in subprocesses.
+import jax  # noqa: E402
+
+jax.devices()

@@ -5,12 +5,15 @@ import csv
 import json
 import re
 import socket
+import subprocess
+import sys
 
 import jax
 import numpy as np
 import pytest
 
 from lfjax.config import ConfigError, make_config, parse_overrides
+from lfjax.drivers.sharding import devices_for
 from lfjax.hyper import from_config, run_grid
 from lfjax.train import make_train, seed_keys
 from tests.helpers import cli_check, cli_env, cli_train, tiny_cfg
@@ -209,3 +212,36 @@ def test_partial_multiprocess_env_is_an_error(tmp_path):
     _, err = p.communicate(timeout=120)
     assert p.returncode == 2
     assert err.strip().splitlines()[-1].startswith("error: multi-process launch needs all of LFJAX_COORDINATOR")
+
+
+@pytest.mark.parametrize(
+    "runs,visible,want", [(3, 3, 3), (3, 2, 1), (4, 2, 2), (5, 3, 1), (6, 4, 3), (1, 8, 1), (2, 1, 1)]
+)
+def test_devices_for_fills_the_devices_without_padding(runs, visible, want):
+    assert devices_for(runs, visible) == want
+
+
+def test_split_cpu_before_the_backend_and_after_it(tmp_path):
+    code = (
+        "from lfjax.drivers.sharding import split_cpu\n"
+        "from lfjax.errors import ConfigError\n"
+        "print(split_cpu(3))\n"
+        "try:\n    split_cpu(2)\nexcept ConfigError as e:\n    print('error:', e)\n"
+        "print(split_cpu(2, strict=False))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], env=cli_env(), capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    lines = out.stdout.strip().splitlines()
+    assert lines[0] == "3"
+    assert lines[1] == (
+        "error: cpu_devices=2: the XLA backend already started with 3 CPU device(s); "
+        "split the CPU before anything runs on it"
+    )
+    assert lines[2] == "3"
+
+
+def test_experiments_reject_a_bad_cpu_devices(tmp_path):
+    from experiments import run as exprun
+
+    assert exprun.main(["classic", "budget=tiny", f"root={tmp_path}", "cpu_devices=0"]) == 2
+    assert exprun.main(["classic", "budget=tiny", f"root={tmp_path}", "cpu_devices=two"]) == 2

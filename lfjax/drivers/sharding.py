@@ -19,6 +19,8 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
+from lfjax.errors import ConfigError
+
 ENV_VARS = ("LFJAX_COORDINATOR", "LFJAX_NUM_PROCESSES", "LFJAX_PROCESS_ID")
 
 
@@ -30,8 +32,6 @@ def initialize_from_env() -> bool:
         return False
     missing = [k for k, v in given.items() if not v]
     if missing:
-        from lfjax.config import ConfigError
-
         raise ConfigError(f"multi-process launch needs all of {', '.join(ENV_VARS)}; missing {', '.join(missing)}")
     if not _initialized():
         jax.distributed.initialize(
@@ -40,6 +40,37 @@ def initialize_from_env() -> bool:
             process_id=int(given["LFJAX_PROCESS_ID"]),
         )
     return True
+
+
+def split_cpu(n: int, strict: bool = True) -> int:
+    """Make this process's CPU ``n`` XLA devices; returns the devices now visible.
+
+    One XLA CPU device runs its program as one stream of ops, and a cpu preset's
+    ops are mostly too small for XLA's intra-op threads, so several runs vmapped
+    on one device leave cores idle; sharded over ``n`` devices (``devices=n``)
+    their blocks run side by side (``python -m benchmarks.seed_devices``). Only
+    before anything starts the backend (importing gymnax does). A device count
+    already forced by ``XLA_FLAGS`` stands. No effect on an accelerator's devices.
+    ``strict=False``: a backend already started keeps its devices (no error).
+    """
+    if n < 1:
+        raise ConfigError(f"cpu_devices={n}: expected a positive count")
+    if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
+        try:
+            jax.config.update("jax_num_cpu_devices", n)
+        except RuntimeError:
+            have = len(jax.devices("cpu"))
+            if have != n and strict:
+                raise ConfigError(
+                    f"cpu_devices={n}: the XLA backend already started with {have} CPU device(s); "
+                    "split the CPU before anything runs on it"
+                ) from None
+    return len(jax.devices())
+
+
+def devices_for(num_runs: int, visible: int) -> int:
+    """The most devices (at most ``visible``) that ``num_runs`` runs fill without padding."""
+    return max(d for d in range(1, min(num_runs, visible) + 1) if num_runs % d == 0)
 
 
 def _initialized() -> bool:
@@ -69,8 +100,6 @@ class Layout(NamedTuple):
 
 def make_layout(num_runs: int, devices: int = 0) -> Layout:
     """``devices``: 0 = every visible device (all hosts'), N = the first N (one process only)."""
-    from lfjax.config import ConfigError
-
     devs = jax.devices()
     if devices:
         if devices > len(devs):
