@@ -75,17 +75,21 @@ def main(argv=None) -> int:
     if a.inner:
         print(json.dumps(measure(a.env, a.agent, a.seeds, a.inner, a.chunks)))
         return 0
-    rows = [child(a.env, a.agent, a.seeds, d, a.chunks) for d in (1, a.seeds)]
-    out = dict(
-        env=a.env,
-        agent=a.agent,
-        seeds=a.seeds,
+    print(json.dumps(run(a.env, a.agent, a.seeds, a.chunks)))
+    return 0
+
+
+def run(env: str, agent: str, seeds: int, chunks: int) -> dict:
+    """Both device counts, one after the other: the JSON this prints."""
+    rows = [child(env, agent, seeds, d, chunks) for d in (1, seeds)]
+    return dict(
+        env=env,
+        agent=agent,
+        seeds=seeds,
         cpu_count=os.cpu_count(),
         rows=rows,
         speedup=rows[1]["env_steps_per_s"] / rows[0]["env_steps_per_s"],
     )
-    print(json.dumps(out))
-    return 0
 
 
 if __name__ == "__main__":

@@ -521,6 +521,14 @@ def main(argv=None):
     res["sweep_devices"] = sweep_devices.run_forced(q)
     print(res["sweep_devices"], flush=True)
 
+    # 8. an experiment's seeds on 1 device vs one forced host device per seed (subprocesses;
+    # minutes each, so not in --quick: the renderer is tested on a recorded result)
+    if not q:
+        from benchmarks import seed_devices
+
+        res["seed_devices"] = [seed_devices.run(env="breakout", agent=a, seeds=3, chunks=3) for a in ("lf", "ad")]
+        print(res["seed_devices"], flush=True)
+
     out = Path(args.out)
     (out / "results").mkdir(parents=True, exist_ok=True)
     stamp = datetime.date.today().isoformat()
@@ -529,6 +537,26 @@ def main(argv=None):
     (out / ("RESULTS-quick.md" if q else "RESULTS.md")).write_text(render_md(res, path.name))
     print(f"wrote {path}")
     return res
+
+
+def seed_devices_lines(results: list[dict]) -> list[str]:
+    """RESULTS.md's section from :func:`benchmarks.seed_devices.run`'s results."""
+    lines = [
+        "",
+        "## An experiment's seeds: 1 device vs one forced host device per seed (cpu preset, train chunks)",
+        "",
+        "`python -m benchmarks.seed_devices`; what `experiments.run`'s `cpu_devices=auto` does.",
+        "",
+        "| env | agent | seeds | 1 device, env steps/s (all seeds) | 1 device per seed | speedup |",
+        "|---|---|---|---|---|---|",
+    ]
+    for r in results:
+        one, split = r["rows"]
+        lines.append(
+            f"| {r['env']} | {r['agent']} | {r['seeds']} | {one['env_steps_per_s']:.0f} | "
+            f"{split['env_steps_per_s']:.0f} | {r['speedup']:.2f}x |"
+        )
+    return lines
 
 
 def render_md(res, json_name):
@@ -598,6 +626,8 @@ def render_md(res, json_name):
         f"vmapped {sa['vmapped_steps_per_s']:.0f} env steps/s, 1 seed {sa['one_seed_steps_per_s']:.0f}: "
         f"{sa['speedup']:.2f}x.",
     ]
+    if "seed_devices" in res:
+        lines += seed_devices_lines(res["seed_devices"])
     if "sweep_devices" in res:
         sd = res["sweep_devices"]
         lines += [

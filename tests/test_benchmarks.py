@@ -143,3 +143,16 @@ def test_pqn_benchmark_rows_and_ratios():
         "pqn lf / pqn dqn (backprop, matched MLP): 0.80x" in md
         and "pqn lf / replay lf, env steps per second: 10.0x" in md
     )
+
+
+def test_seed_devices_rows_render_from_a_recorded_result():
+    """The section throughput writes from benchmarks.seed_devices (too slow for --quick), on
+    the recorded sitting's numbers."""
+    from pathlib import Path
+
+    from benchmarks.throughput import seed_devices_lines
+
+    rec = json.loads((Path(__file__).parents[1] / "benchmarks/results/2026-12-15-vm-seed-devices.json").read_text())
+    lines = seed_devices_lines(rec["seed_devices"])
+    assert lines[-2] == "| breakout | lf | 3 | 1576 | 2934 | 1.86x |"
+    assert lines[-1] == "| asterix | ad | 2 | 962 | 1260 | 1.31x |"
