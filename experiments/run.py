@@ -170,12 +170,8 @@ def parse_args(argv: list[str]) -> dict:
 def main(argv: list[str] | None = None) -> int:
     from experiments import report
     from lfjax.config import ConfigError, make_config
-    from lfjax.run import Diverged
 
     argv = sys.argv[1:] if argv is None else argv
-    from lfjax.run import graceful_stop_signals
-
-    graceful_stop_signals()  # end a sitting with kill -TERM: the running run checkpoints
     try:
         args = parse_args(argv)
         specs = runs_of(args["name"], args["budget"], args["games"], args["agents"])
@@ -184,6 +180,10 @@ def main(argv: list[str] | None = None) -> int:
     except (ExperimentError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    # only now: lfjax.run imports gymnax, which starts the XLA backend (no more splitting)
+    from lfjax.run import Diverged, graceful_stop_signals
+
+    graceful_stop_signals()  # end a sitting with kill -TERM: the running run checkpoints
     root = Path(args["root"])
     rc = 0
     try:

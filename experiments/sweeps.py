@@ -474,7 +474,6 @@ def write_report() -> Path:
 def main(argv: list[str] | None = None) -> int:
     from experiments.run import split_cpu
     from lfjax.config import ConfigError, make_config
-    from lfjax.run import graceful_stop_signals
 
     argv = sys.argv[1:] if argv is None else argv
     if argv == ["report"]:
@@ -495,6 +494,9 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    # only now: lfjax.run imports gymnax, which starts the XLA backend (no more splitting)
+    from lfjax.run import graceful_stop_signals
+
     graceful_stop_signals()
     started = time.time()
     try:

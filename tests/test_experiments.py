@@ -5,6 +5,8 @@ resume after an interruption)."""
 import csv
 import json
 import math
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -14,6 +16,7 @@ from experiments import run as exprun
 from experiments.aggregate import aggregate, bootstrap_ci, curve_mean_se, iqm, learning_curves, mean_se
 from experiments.definitions import RunSpec, run_overrides, runs_of
 from lfjax.config import make_config
+from tests.helpers import cli_env
 
 # ---------------------------------------------------------------------------
 # Aggregation, by hand
@@ -375,3 +378,14 @@ def test_claims_get_a_verdict_from_the_runs_they_compare():
     # what has not run yet is listed, not judged
     assert "Waiting for runs: depth helps, though no error crosses cells (seaquest, lf)" in md
     assert "(seaquest, ad)" in md
+
+
+def test_the_command_shards_each_runs_seeds_over_split_cpu_devices(tmp_path):
+    """``python -m experiments.run`` in a process of its own splits the CPU before
+    anything starts the backend (cpu_devices=auto: the tiny budget's 2 seeds)."""
+    args = [sys.executable, "-m", "experiments.run", "classic", "budget=tiny", f"root={tmp_path}"]
+    args += ["games=cartpole", "agents=dqn", "progress=false"]
+    res = subprocess.run(args, env=cli_env(), capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-2000:]
+    cfg = json.loads((tmp_path / "runs" / "tiny" / "cartpole-dqn" / "config.json").read_text())
+    assert (cfg["num_seeds"], cfg["devices"]) == (2, 2)
