@@ -169,6 +169,21 @@ SWEEPS = {
             "lf-scaled-q": dict(scaled_q=True),
         },
     ),
+    "eps500k": Sweep(
+        "eps500k",
+        "The MinAtar cpu preset with epsilon annealed over 500k env steps (eps_fraction 0.5: the schedule the "
+        "paper's 5M-step curves had at 1M), game by game against the matrix's run at 0.1 "
+        "(experiments/results/runs/cpu/<game>-<agent>): on Asterix it lifted ad from 3.48 to 4.70 at 1M "
+        "(asterix/ad-cpu-eps500k); a family preset changes only if no game loses.",
+        dict(total_steps=1_000_000, num_seeds=3, checkpoint_every=250_000, eps_fraction=0.5),
+        {
+            "breakout-lf": dict(env="breakout", agent="lf"),
+            "breakout-dqn": dict(env="breakout", agent="dqn"),
+            "asterix-lf": dict(env="asterix", agent="lf"),
+            "freeway-lf": dict(env="freeway", agent="lf"),
+        },
+        curve_at=(100_000, 200_000, 300_000, 400_000, 500_000, 600_000, 1_000_000),
+    ),
     "stability": Sweep(
         "stability",
         "Why LF without LayerNorm diverges (v1: every classic task, and Asterix at 630k): the forward-in-time "
