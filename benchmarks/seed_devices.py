@@ -21,36 +21,15 @@ import json
 import os
 import subprocess
 import sys
-import time
 
 
 def measure(env: str, agent: str, seeds: int, devices: int, chunks: int) -> dict:
-    import jax
-
+    # imported here: the parent process only launches one child per device count
+    from benchmarks.throughput import timed_chunks
     from lfjax.config import make_config
-    from lfjax.drivers import driver
 
     cfg = make_config(env=env, agent=agent, preset="cpu", num_seeds=seeds, devices=devices, progress=False)
-    s = driver.setup(cfg)
-    carry = driver.warm_up(s, driver.initial(s))
-    t0 = time.perf_counter()
-    carry, m = driver.step(s, carry)
-    jax.block_until_ready(m)
-    compile_s = time.perf_counter() - t0
-    times = []
-    for _ in range(chunks):
-        t0 = time.perf_counter()
-        carry, m = driver.step(s, carry)
-        jax.block_until_ready(m)
-        times.append(time.perf_counter() - t0)
-    med = sorted(times)[len(times) // 2]
-    return dict(
-        devices=devices,
-        runs=s.grid.num_runs,
-        env_steps_per_s=s.trainer.shape.chunk_steps * s.grid.num_runs / med,
-        chunk_s_median=med,
-        first_chunk_s_incl_compile=compile_s,
-    )
+    return dict(devices=devices, **timed_chunks(cfg, chunks))
 
 
 def child(env: str, agent: str, seeds: int, devices: int, chunks: int) -> dict:

@@ -17,7 +17,6 @@ import json
 import os
 import subprocess
 import sys
-import time
 
 FORCED = 4
 
@@ -44,31 +43,13 @@ def config(quick: bool, devices: int):
 
 
 def measure(quick: bool, devices: int, chunks: int) -> dict:
-    import jax
-
-    from lfjax.drivers import driver
+    # imported here: the parent process only launches the forced-device child
+    from benchmarks.throughput import timed_chunks
 
     cfg = config(quick, devices)
-    s = driver.setup(cfg)
-    carry = driver.warm_up(s, driver.initial(s))
-    t0 = time.perf_counter()
-    carry, m = driver.step(s, carry)
-    jax.block_until_ready(m)
-    compile_s = time.perf_counter() - t0
-    times = []
-    for _ in range(chunks):
-        t0 = time.perf_counter()
-        carry, m = driver.step(s, carry)
-        jax.block_until_ready(m)
-        times.append(time.perf_counter() - t0)
-    med = sorted(times)[len(times) // 2]
     return dict(
         devices=devices,
-        runs=s.grid.num_runs,
-        env_steps_per_s=s.trainer.shape.chunk_steps * s.grid.num_runs / med,
-        chunk_s_median=med,
-        chunk_s_min=min(times),
-        first_chunk_s_incl_compile=compile_s,
+        **timed_chunks(cfg, chunks),
         layers=list(cfg.layers),
         batch=cfg.batch_size,
         num_envs=cfg.num_envs,

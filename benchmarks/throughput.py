@@ -204,9 +204,27 @@ def train_timer(cfg, donate=True):
         train_every=cfg.train_every,
         context=cfg.context,
         layers=list(cfg.layers),
+        runs=s.grid.num_runs,
+        chunk_steps=s.trainer.shape.chunk_steps,
         first_chunk_s_incl_compile=compile_s,
     )
     return row, time_chunk
+
+
+def timed_chunks(cfg, chunks: int) -> dict:
+    """``chunks`` train chunks after :func:`train_timer`'s warm-up and compile: the median
+    chunk's env steps/s (all runs), the median and fastest chunk's seconds."""
+    row, time_chunk = train_timer(cfg)
+    steps = row["chunk_steps"] * row["runs"]
+    times = sorted(steps / time_chunk() for _ in range(chunks))
+    med = times[len(times) // 2]
+    return dict(
+        runs=row["runs"],
+        env_steps_per_s=steps / med,
+        chunk_s_median=med,
+        chunk_s_min=times[0],
+        first_chunk_s_incl_compile=row["first_chunk_s_incl_compile"],
+    )
 
 
 def bench_train(cfg, repeats=1, chunks=2, donate=True):

@@ -87,18 +87,24 @@ def split_cpu(choice: str, cfgs: list) -> int:
     return sharding.split_cpu(n, strict=choice != "auto")
 
 
+def on_devices(cfg, visible: int):
+    """``cfg`` with its runs sharded over as many of ``visible`` devices as they fill evenly."""
+    from lfjax.config import make_config
+    from lfjax.drivers.sharding import devices_for
+    from lfjax.hyper import num_runs
+
+    return make_config(dict(cfg.to_dict(), devices=devices_for(num_runs(cfg), visible)))
+
+
 def run_one(spec: RunSpec, root: Path, progress: bool = True, devices: int = 1) -> dict:
     """Train one (game, variant) unless already done; resume if interrupted before.
     ``devices``: those visible, over which its runs are sharded (as many as fill them evenly)."""
     from lfjax import run as lfrun
     from lfjax.config import make_config
-    from lfjax.drivers.sharding import devices_for
-    from lfjax.hyper import num_runs
     from lfjax.io.store import atomic_write_text
 
     out = run_dir(root, spec)
-    cfg = make_config(run_overrides(spec), out=str(out), overwrite=True, progress=progress)
-    cfg = make_config(dict(cfg.to_dict(), devices=devices_for(num_runs(cfg), devices)))
+    cfg = on_devices(make_config(run_overrides(spec), out=str(out), overwrite=True, progress=progress), devices)
     status = run_status(out)
     saved = out / "config.json"
     # through make_config, so that keys added to Config since the run started take their defaults

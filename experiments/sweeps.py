@@ -339,10 +339,9 @@ def overrides(sweep: Sweep, run: str) -> dict:
 def run_one(sweep: Sweep, run: str, devices: int = 1) -> str:
     """Train one run unless it is done or diverged; returns its status afterwards.
     ``devices``: those visible, over which its runs are sharded (as many as fill them evenly)."""
+    from experiments.run import on_devices
     from lfjax import run as lfrun
     from lfjax.config import make_config
-    from lfjax.drivers.sharding import devices_for
-    from lfjax.hyper import num_runs
     from lfjax.io.store import atomic_write_text
 
     out = run_dir(sweep.name, run)
@@ -351,8 +350,7 @@ def run_one(sweep: Sweep, run: str, devices: int = 1) -> str:
     if (out / "diverged.json").is_file():
         return "diverged"
     resume = (out / "checkpoint" / "state.msgpack").is_file()
-    cfg = make_config(overrides(sweep, run), out=str(out), overwrite=True)
-    cfg = make_config(dict(cfg.to_dict(), devices=devices_for(num_runs(cfg), devices)))
+    cfg = on_devices(make_config(overrides(sweep, run), out=str(out), overwrite=True), devices)
     if resume:
         cfg, _ = lfrun.resume_config({"resume": str(out)})
     out.mkdir(parents=True, exist_ok=True)
