@@ -22,8 +22,9 @@ from experiments.definitions import BUDGETS, EXPERIMENTS, RunSpec, run_overrides
 DEFAULT_ROOT = Path(__file__).resolve().parent / "results"
 # what may differ between the saved config.json of a run and a re-run of it
 # (layer_update and devices change how fast a run goes, not what it computes; eval_every
-# adds evals.csv and changes no training number: a shared run done without it stands)
-_VOLATILE = {"out", "overwrite", "resume", "progress", "layer_update", "devices", "eval_every"}
+# adds evals.csv and changes no training number: a shared run done without it stands;
+# checkpoint_every only says when the state is saved, and a resumed run is exact)
+_VOLATILE = {"out", "overwrite", "resume", "progress", "layer_update", "devices", "eval_every", "checkpoint_every"}
 _LAYOUT = ("layer_update", "devices")
 
 

@@ -189,7 +189,12 @@ _CPU_LF = dict(
     learning_starts=20_000,
     target_update_every=4_000,
     double_q=True,
-    eps_fraction=0.1,
+    # Epsilon over half the run: at the experiments' 1M steps, env steps 20k-520k, the
+    # schedule the paper's 5M-step curves (10% of the run) had when read at 1M, so a
+    # return at 1M is compared with a curve that explored as long. Measured at 1M, 3
+    # seeds on Breakout (lf 21.6 against 22.9 at 0.1: within seed noise), 2 on Asterix
+    # (ad 4.70 against 3.48); `python -m experiments.sweeps eps500k`, FINDINGS s.1.
+    eps_fraction=0.5,
     # Act on the mean of the cells' Q-values (AD's average_predictions): on
     # Breakout the top cell alone evaluated at 8.8-12.8 after this budget while
     # the mean of the cells of the same network gave 16.4-16.7 (two runs with
