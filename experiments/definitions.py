@@ -13,7 +13,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 MINATAR_GAMES = ("breakout", "asterix", "freeway", "space_invaders", "seaquest")
-CLASSIC_GAMES = ("cartpole", "acrobot", "mountain_car")
+CLASSIC_GAMES = ("cartpole", "acrobot", "mountain_car", "lunar_lander")
+# the classic tasks gymnax steps; LunarLander (Box2D) is stepped on the host (lfjax.host_env)
+GYMNAX_CLASSIC = CLASSIC_GAMES[:3]
 
 # variant -> config overrides (on top of the budget's preset). The single cell's
 # width is filled in by :func:`run_overrides`, which knows the preset and the env.
@@ -75,7 +77,8 @@ BUDGETS = {
         num_seeds=3,
         minatar_steps=1_000_000,
         classic_steps=200_000,
-        per_game_steps=(("mountain_car", 400_000),),
+        # LunarLander at 1M: the step count of the paper's curve (Appendix C) and of the target
+        per_game_steps=(("mountain_car", 400_000), ("lunar_lander", 1_000_000)),
     ),
     # The paper's protocol, for a GPU: 5M steps (MinAtar), 1M (classic), 10 seeds.
     "paper": Budget("paper", preset="paper", num_seeds=10, minatar_steps=5_000_000, classic_steps=1_000_000),
@@ -144,7 +147,7 @@ EXPERIMENTS = {
         "classic",
         CLASSIC_GAMES,
         ("lf", "ad", "dqn"),
-        "CartPole, Acrobot, MountainCar x {lf, ad, dqn}",
+        "CartPole, Acrobot, MountainCar, LunarLander (Gymnasium's, stepped on the host) x {lf, ad, dqn}",
     ),
     "pqn": Experiment(
         "pqn",
@@ -157,7 +160,7 @@ EXPERIMENTS = {
     ),
     "pqn-classic": Experiment(
         "pqn-classic",
-        CLASSIC_GAMES,
+        GYMNAX_CLASSIC,
         ("lf-pqn", "ad-pqn", "dqn-pqn"),
         "The replay-free learner on classic control (PQN's CartPole settings: 32 envs x 64 steps, 500k steps)"
         " x {lf, ad, the matched MLP}; the paper's columns are its replay curves at 1M steps",

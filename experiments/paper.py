@@ -39,6 +39,9 @@ AT_STEPS: dict[tuple[str, int], Reference] = {
     ("acrobot", 200_000): Reference(-85.0, -90.0, None, _FIG8),
     ("mountain_car", 200_000): Reference(-160.0, -190.0, None, _FIG8),
     ("mountain_car", 400_000): Reference(-115.0, -150.0, None, _FIG8),
+    ("lunar_lander", 1_000_000): Reference(
+        250.0, 230.0, None, "paper Appendix C (LunarLander, beside CleanRL's DQN), at 1M"
+    ),
     ("cartpole", 1_000_000): Reference(500.0, None, None, "paper Fig. 8 at 1M"),
     ("acrobot", 1_000_000): Reference(-70.0, None, None, "paper Fig. 8 at 1M"),
     ("mountain_car", 1_000_000): Reference(-108.0, None, None, "paper Fig. 8 at 1M"),
@@ -51,7 +54,8 @@ GYMNAX_PPO_10M = {"asterix": 15.0, "breakout": 28.0, "freeway": 58.0, "space_inv
 # The fidelity issue's targets, on the paper's metric at the cpu budget: lf/ad at least the
 # paper's AD at that step count; dqn and dqn_minatar at least the MinAtar DQN; classic
 # control for lf, ad and dqn at these floors.
-CLASSIC_TARGETS = {"cartpole": 450.0, "acrobot": -90.0, "mountain_car": -130.0}
+# LunarLander: the issue asks 200 of lf and ad at 1M (the paper's AD ~250).
+CLASSIC_TARGETS = {"cartpole": 450.0, "acrobot": -90.0, "mountain_car": -130.0, "lunar_lander": 200.0}
 
 
 def reference(task: str, steps: int) -> Reference | None:

@@ -103,7 +103,12 @@ def load_experiment(root: Path, name: str, budget: str) -> dict[tuple[str, str],
 # Figures
 # ---------------------------------------------------------------------------
 
-LABELS = {"space_invaders": "SpaceInvaders", "mountain_car": "MountainCar", "cartpole": "CartPole"}
+LABELS = {
+    "space_invaders": "SpaceInvaders",
+    "mountain_car": "MountainCar",
+    "cartpole": "CartPole",
+    "lunar_lander": "LunarLander",
+}
 
 
 def _title(game: str) -> str:

@@ -102,6 +102,8 @@ def run_one(spec: RunSpec, root: Path, progress: bool = True, devices: int = 1) 
     ``devices``: those visible, over which its runs are sharded (as many as fill them evenly)."""
     from lfjax import run as lfrun
     from lfjax.config import make_config
+    from lfjax.env_names import is_gymnasium
+    from lfjax.host_env import why_not_resumable
     from lfjax.io.store import atomic_write_text
 
     out = run_dir(root, spec)
@@ -123,6 +125,13 @@ def run_one(spec: RunSpec, root: Path, progress: bool = True, devices: int = 1) 
         return {}
     out.mkdir(parents=True, exist_ok=True)
     resume = status == "partial"
+    why = why_not_resumable(out / "checkpoint") if resume and is_gymnasium(cfg.env) else None
+    if why:  # LunarLander's Box2D envs: the sitting that stopped is lost, the run starts over
+        print(
+            f"experiments: {spec.name} ({spec.budget}) cannot resume (its host envs {why}); starting over", flush=True
+        )
+        (out / "checkpoint" / "state.msgpack").unlink()
+        resume = False
     if resume:
         # a checkpoint's state is laid out by these (layer_update=fused keeps the
         # optimiser state per cell), so a run resumes with the ones it started with

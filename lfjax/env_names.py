@@ -9,6 +9,8 @@ from __future__ import annotations
 
 from lfjax.errors import ConfigError
 
+GYMNASIUM_PREFIX = "gymnasium:"  # env=gymnasium:<id>: a Gymnasium env stepped on the host (lfjax.host_env)
+
 SHORT_NAMES = {
     "breakout": "Breakout-MinAtar",
     "asterix": "Asterix-MinAtar",
@@ -18,21 +20,21 @@ SHORT_NAMES = {
     "cartpole": "CartPole-v1",
     "acrobot": "Acrobot-v1",
     "mountain_car": "MountainCar-v0",
+    # gymnax has no Box2D: stepped on the host (lfjax.host_env), with the [gymnasium] extra
+    "lunar_lander": GYMNASIUM_PREFIX + "LunarLander-v3",
 }
-GYMNAX_IDS = {v: v for v in SHORT_NAMES.values()}
+GYMNAX_IDS = {v: v for v in SHORT_NAMES.values() if not v.startswith(GYMNASIUM_PREFIX)}
 FAMILIES = ("minatar", "classic")
 
 
-GYMNASIUM_PREFIX = "gymnasium:"  # env=gymnasium:<id>: a Gymnasium env stepped on the host (lfjax.host_env)
-
-
 def is_gymnasium(name: str) -> bool:
-    return isinstance(name, str) and name.startswith(GYMNASIUM_PREFIX)
+    """Stepped on the host: ``gymnasium:<id>``, or a short name for one (``lunar_lander``)."""
+    return isinstance(name, str) and SHORT_NAMES.get(name, name).startswith(GYMNASIUM_PREFIX)
 
 
 def resolve_env_name(name: str) -> str:
-    """Short name or gymnax id -> gymnax id; ``gymnasium:<id>`` as given; :class:`ConfigError` otherwise."""
-    if is_gymnasium(name):
+    """Short name -> its id; a gymnax id or ``gymnasium:<id>`` as given; :class:`ConfigError` otherwise."""
+    if isinstance(name, str) and name.startswith(GYMNASIUM_PREFIX):
         if not name[len(GYMNASIUM_PREFIX) :].strip():
             raise ConfigError(
                 f"env={name!r}: give a Gymnasium id after 'gymnasium:', e.g. env=gymnasium:LunarLander-v3"

@@ -12,6 +12,7 @@ import json
 import sys
 
 from lfjax.config import ConfigError, parse_args
+from lfjax.env_names import is_gymnasium
 
 USAGE = "usage: python -m lfjax.evaluate out=DIR [episodes=N] [epsilon=X] [seed=K] [video=true]"
 ARGS = {"out": str, "episodes": int, "epsilon": float, "seed": int, "video": bool}
@@ -39,7 +40,7 @@ def main(argv: list[str] | None = None) -> int:
         from lfjax.learners.trainer import make_trainer
 
         cfg, _, params = load_params(args["out"])
-        if args.get("video", False) and cfg.env.startswith("gymnasium:"):
+        if args.get("video", False) and is_gymnasium(cfg.env):
             raise ConfigError(
                 f"video=true renders gymnax envs only; env={cfg.env} renders through Gymnasium's render_mode"
             )

@@ -317,6 +317,15 @@ def load_host_envs(ck_dir: Path, env_name: str, chunk: int) -> None:
         _NEXT[0] = max(_NEXT[0], payload["next"])
 
 
+def why_not_resumable(ck_dir: Path) -> str | None:
+    """Why the host envs saved in ``ck_dir`` cannot resume (Box2D's), or None (they can, or none were saved)."""
+    for p in sorted(Path(ck_dir).glob("host_envs-*.pkl")):
+        why = pickle.loads(p.read_bytes())["why_not"]
+        if why:
+            return why
+    return None
+
+
 def prune_host_envs(ck_dir: Path, chunk: int) -> None:
     """Remove the host envs of other chunks (once ``state.msgpack`` is of ``chunk``)."""
     for p in Path(ck_dir).glob("host_envs-*.pkl"):

@@ -1,4 +1,4 @@
-"""All eight envs by short name, vectorised, under the MinAtar protocol by default."""
+"""Every env by short name (LunarLander through Gymnasium), vectorised, under the MinAtar protocol by default."""
 
 import jax
 import jax.numpy as jnp

@@ -84,7 +84,7 @@ def _params(over: dict) -> int:
 def test_definitions_cover_the_paper_grid():
     assert len(runs_of("minatar", "cpu")) == 5 * 4
     assert {s.game for s in runs_of("ablations", "cpu")} == {"seaquest", "asterix"}
-    assert {s.game for s in runs_of("classic", "cpu")} == {"cartpole", "acrobot", "mountain_car"}
+    assert {s.game for s in runs_of("classic", "cpu")} == {"cartpole", "acrobot", "mountain_car", "lunar_lander"}
     cpu = run_overrides(RunSpec("breakout", "lf", "cpu"))
     assert cpu["total_steps"] >= 1_000_000 and cpu["num_seeds"] >= 3
     pap = run_overrides(RunSpec("seaquest", "ad", "paper"))

@@ -170,3 +170,25 @@ def test_original_minatar_spec():
     assert set(np.unique(obs)) <= {0.0, 1.0}
     o, r, te, tr, final = spec.env._host_step(handles, np.zeros((1, 2), np.int64))
     assert o.shape == (1, 2, 400) and r.dtype == np.float32
+
+
+def test_lunar_lander_in_the_classic_experiment_starts_over_where_it_cannot_resume(tmp_path, capsys):
+    """``lunar_lander`` is the classic experiment's fourth task, by its short name; a sitting
+    stopped after a checkpoint cannot resume (Box2D), so the next sitting trains it from scratch."""
+    pytest.importorskip("Box2D", reason=EXTRA)
+    import json
+
+    from experiments import run as exprun
+
+    argv = ["classic", "budget=tiny", f"root={tmp_path}", "progress=false", "games=lunar_lander", "agents=lf"]
+    assert exprun.main(argv) == 0
+    out = tmp_path / "runs" / "tiny" / "lunar_lander-lf"
+    saved = json.loads((out / "config.json").read_text())
+    assert (saved["env"], saved["num_envs"], saved["total_steps"]) == ("lunar_lander", 4, 3000)
+    assert host_env.why_not_resumable(out / "checkpoint") == "a restored copy fails to step (AssertionError)"
+    (out / "summary.json").unlink()
+    (out / "checkpoint" / "state.msgpack").write_bytes(b"the state of a stopped sitting")
+    capsys.readouterr()
+    assert exprun.main(argv) == 0
+    assert "lunar_lander-lf (tiny) cannot resume (its host envs a restored copy fails" in capsys.readouterr().out
+    assert (out / "summary.json").is_file() and not (out / "checkpoint" / "state.msgpack").exists()
