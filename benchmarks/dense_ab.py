@@ -3,9 +3,10 @@
     python -m benchmarks.dense_ab [--layers 128,64,64] [--batch 128] [--rounds 7]
 
 ``lfjax.kernels.dense`` moves the weight gradient onto XLA CPU's fast matmul
-path; it was measured on LF's update. This asks whether the MLP DQN, which
-uses it too, gains or loses at a given size: both variants compiled in one
-process (the plain one by tracing the MLP with ``lax.dot_general``), then
+path; it was measured on LF's update. This asks whether the MLP DQN would
+gain or lose by it at a given size (it measured slower, so the MLP traces
+``dqn.MLP_DOT = lax.dot_general``): both variants compiled in one process
+(the kernel's by tracing the MLP with ``dense_dot_general``), then
 timed in interleaved rounds of 10 updates in a ``lax.scan``, as in training.
 Prints one JSON line: median ms per update of each, and plain / dense.
 """
@@ -22,14 +23,14 @@ from benchmarks.throughput import fake_batch, updates_in_scan
 from lfjax import envs
 from lfjax.agents import dqn, make_agent
 from lfjax.config import make_config
+from lfjax.kernels.dense import dense_dot_general
 
 SCAN = 10
 
 
 def compiled(cfg, spec, plain: bool):
-    kept = dqn.dense_dot_general
-    if plain:
-        dqn.dense_dot_general = jax.lax.dot_general
+    kept = dqn.MLP_DOT
+    dqn.MLP_DOT = jax.lax.dot_general if plain else dense_dot_general
     try:
         agent = make_agent(cfg, spec)
         p = agent.init(jax.random.key(0))
@@ -37,7 +38,7 @@ def compiled(cfg, spec, plain: bool):
         fn = updates_in_scan(agent, fake_batch(agent, spec, cfg.batch_size, 1), SCAN)
         jax.block_until_ready(fn(p, o))  # traced and compiled under the chosen dot
     finally:
-        dqn.dense_dot_general = kept
+        dqn.MLP_DOT = kept
     return fn, p, o
 
 

@@ -13,6 +13,13 @@ from lfjax.kernels import losses
 from lfjax.kernels.dense import dense, dense_dot_general
 from lfjax.kernels.replay import Transition
 
+# The MLP's dot: plain. lfjax's dense kernel (lfjax.kernels.dense, which LF's cells and
+# the MinAtar net use) made this update slower: at the cpu preset's matched size
+# ([254, 127, 127], batch 128) 1.44 / 1.25 ms per update against 1.25 / 1.15 plain, and
+# at the paper's ([985, 492, 492], batch 32) 3.30 / 3.34 against 3.41 / 3.15 (two
+# interleaved sittings, 2026-12-15; `python -m benchmarks.dense_ab`, which swaps this).
+MLP_DOT = jax.lax.dot_general
+
 
 class MLP(nn.Module):
     widths: Sequence[int]
@@ -22,10 +29,10 @@ class MLP(nn.Module):
     @nn.compact
     def __call__(self, x):
         for w in self.widths:
-            x = nn.relu(nn.Dense(w, dot_general=dense_dot_general)(x))
+            x = nn.relu(nn.Dense(w, dot_general=MLP_DOT)(x))
             if self.layer_norm:
                 x = nn.LayerNorm(epsilon=1e-6)(x)
-        return nn.Dense(self.num_actions, dot_general=dense_dot_general)(x)
+        return nn.Dense(self.num_actions, dot_general=MLP_DOT)(x)
 
 
 class PatchConv3x3(nn.Module):
