@@ -22,8 +22,10 @@ from experiments.definitions import BUDGETS, EXPERIMENTS, MINATAR_GAMES, RunSpec
 DEFAULT_ROOT = Path(__file__).resolve().parent / "results"
 PROTOCOL = (
     "v2. MinAtar protocol (sticky actions 0.1, no episode cap; Freeway's 2500-step clock; gym's limits for "
-    "classic control). Epsilon anneals linearly over `eps_fraction x total_steps` env steps starting at the first "
-    "update (the AD reference's schedule). Two metrics per seed: **train**, the paper's: the mean return of the "
+    "classic control, with the same sticky actions 0.1, which the paper's classic tasks do not have). Epsilon "
+    "anneals linearly over `eps_fraction x total_steps` env steps starting at the first update (the AD "
+    "reference's schedule; the MinAtar cpu preset over half the run, 20k-520k of 1M: the schedule of the paper's "
+    "5M-step curves when read at 1M). Two metrics per seed: **train**, the paper's: the mean return of the "
     "training episodes completed in the last 5% of env steps (epsilon at its floor), compared with the paper's "
     "curves read at the same step count (`experiments/paper.py`); **eval**, the reference's `evaluate_policy`: the "
     "mean of `eval_episodes` (64) episodes after training at epsilon 0.05, acting policy of the agent (for lf/ad "
@@ -309,7 +311,7 @@ def experiment_section(root: Path, name: str, budget: str, figures: list[str]) -
         lines += [
             "",
             f"Still missing at budget `{budget}` (`python -m experiments.run {name} budget={budget}` "
-            "continues; finished runs are skipped, a partial one resumes):",
+            "continues; finished runs are skipped, a partial one resumes, one on LunarLander starts over):",
             "",
         ]
         for g, v, rec in missing:
