@@ -184,6 +184,17 @@ SWEEPS = {
         },
         curve_at=(100_000, 200_000, 300_000, 400_000, 500_000, 600_000, 1_000_000),
     ),
+    "minatar-numpy": Sweep(
+        "minatar-numpy",
+        "Does lf learn the original numpy MinAtar (gymnasium:MinAtar/Breakout-v1, sticky actions in the env, "
+        "stepped on the host) as it learns gymnax's Breakout? The MinAtar cpu preset, 1M steps, seeds 0-2: the "
+        "comparison is the minatar experiment's gymnax run with the same config and seeds "
+        "(experiments/results/runs/cpu/breakout-lf). The speed of the two envs is measured side by side in "
+        "README (Gymnasium environments), not by these walls.",
+        dict(agent="lf", total_steps=1_000_000, num_seeds=3, checkpoint_every=250_000),
+        {"breakout-lf-numpy": dict(env="gymnasium:MinAtar/Breakout-v1")},
+        curve_at=(100_000, 200_000, 300_000, 400_000, 500_000, 600_000, 1_000_000),
+    ),
     "stability": Sweep(
         "stability",
         "Why LF without LayerNorm diverges (v1: every classic task, and Asterix at 630k): the forward-in-time "
