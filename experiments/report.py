@@ -383,6 +383,58 @@ def claims_section(runs: dict, games) -> list[str]:
     return lines + [""]
 
 
+def stored_context_age(config: dict) -> tuple[float, float]:
+    """How old a sampled transition's stored context is once the replay is full, as (env
+    steps, updates): the acting net wrote it that long before the update that reads it
+    (:meth:`lfjax.kernels.replay.Buffer.mean_age`)."""
+    from lfjax.config import make_config, run_shape
+    from lfjax.kernels.replay import make_buffer
+
+    cfg = make_config(config)
+    buf = make_buffer(cfg.buffer_size, cfg.num_envs, cfg.batch_size, 1)
+    env_steps = buf.mean_age(buf.capacity) * cfg.num_envs
+    shape = run_shape(cfg)
+    return env_steps, env_steps * shape.updates_per_block / shape.block_steps
+
+
+def context_section(runs: dict, games) -> list[str]:
+    """The context experiment's question: burn-in minus stored (training return, 95%
+    bootstrap interval over seeds), the wall of each, and how stale the stored contexts were."""
+    lines = [
+        "Context (stored activations against a burn-in of 10 steps): difference of mean training returns, burn-in "
+        "minus stored, with a 95% percentile-bootstrap interval over seeds; the wall of each run; and the mean age "
+        "of a sampled stored context with the replay full (a sampled transition is uniform over the replay, so its "
+        "context was written that long before the update that reads it).",
+        "",
+        "| game | stored | burn-in | difference [95% CI] | verdict | wall stored / burn-in | stored context's age |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    ages, waiting = set(), []
+    for g in games:
+        stored, burn = runs.get((g, "ad")), runs.get((g, "ad-burnin"))
+        if not (stored and stored.done and burn and burn.done):
+            waiting.append(g)
+            continue
+        a, b = train_return(stored), train_return(burn)
+        d = difference(b, a)
+        env_steps, updates = stored_context_age(stored.config)
+        ages.add(round(updates))
+        lines.append(
+            f"| {_title(g)} | {_fmt(np.mean(a))} | {_fmt(np.mean(b))} | {_fmt(d.diff)} [{_fmt(d.lo)}, {_fmt(d.hi)}] "
+            f"| {d.verdict()} | {_minutes(stored.wall_seconds)} / {_minutes(burn.wall_seconds)} "
+            f"| {env_steps:,.0f} env steps, {updates:,.0f} updates |"
+        )
+    if len(ages) == 1:
+        lines += [
+            "",
+            "The stored contexts are as old on every game here (one preset, one replay size), so this experiment "
+            "cannot say whether staleness predicts the gap; a sweep over `buffer_size` (or `train_every`) would.",
+        ]
+    if waiting:
+        lines += ["", "Waiting for runs: " + "; ".join(f"{g} (ad, ad-burnin)" for g in waiting) + "."]
+    return lines + [""]
+
+
 def write_report(root: Path = DEFAULT_ROOT, md_path: Path | None = None) -> Path:
     root = Path(root)
     if md_path is None:
@@ -418,6 +470,8 @@ def write_report(root: Path = DEFAULT_ROOT, md_path: Path | None = None) -> Path
             body += experiment_section(root, name, budget, figs)
             if name == "ablations":
                 body += claims_section(runs, exp.games)
+            if name == "context":
+                body += context_section(runs, exp.games)
     if len(body) == 6:  # the header only: no experiment has a run yet
         body += [
             "No experiment has run on this protocol yet (`python -m experiments.run NAME budget=cpu`). The runs of the",

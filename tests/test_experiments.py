@@ -380,6 +380,31 @@ def test_claims_get_a_verdict_from_the_runs_they_compare():
     assert "(seaquest, ad)" in md
 
 
+def test_the_context_section_judges_burn_in_against_stored_and_says_how_old_the_stored_contexts_are():
+    from experiments.definitions import RunSpec, run_overrides
+    from lfjax.config import make_config
+
+    def rec(variant, train, wall):
+        cfg = make_config(run_overrides(RunSpec("asterix", variant, "cpu"))).to_dict()
+        r = report.RunRecord(variant, "cpu", "asterix", variant, cfg, wall_seconds=wall)
+        r.summary = dict(train_return=train)
+        return r
+
+    runs = {
+        ("asterix", "ad"): rec("ad", [1.0, 2.0, 3.0, 4.0, 5.0], 600.0),
+        ("asterix", "ad-burnin"): rec("ad-burnin", [11.0, 12.0, 13.0, 14.0, 15.0], 1800.0),
+    }
+    md = "\n".join(report.context_section(runs, ["asterix", "breakout"]))
+    # the cpu preset's replay: 200k transitions over 16 envs, uniform ends: (12,500 - 1) / 2 vectorised
+    # steps x 16 envs = 99,992 env steps; ad updates once per 8 env steps: 12,499 updates
+    assert (
+        "| Asterix | 3.0 | 13.0 | 10.0 [" in md
+        and "| supported | 10 min / 30 min | 99,992 env steps, 12,499 updates |" in md
+    )
+    assert "cannot say whether staleness predicts the gap" in md
+    assert "Waiting for runs: breakout (ad, ad-burnin)." in md
+
+
 def test_the_command_shards_each_runs_seeds_over_split_cpu_devices(tmp_path):
     """``python -m experiments.run`` in a process of its own splits the CPU before
     anything starts the backend (cpu_devices=auto: the tiny budget's 2 seeds)."""

@@ -43,3 +43,12 @@ def test_sample_windows_are_consecutive_steps_of_one_env_and_skip_overwritten_da
     assert step.min() >= 7 and step.max() <= 11
     assert set(step[:, -1]) == {9, 10, 11}  # every valid window end is drawn
     np.testing.assert_array_equal(np.asarray(s.obs[..., 0]), np.asarray(s.action).astype(np.float32))
+
+
+@pytest.mark.parametrize("t", [9, 40])  # filling, and wrapped
+def test_mean_age_is_the_sampled_windows_mean_distance_from_the_write_head(t):
+    buf = replay.Buffer(capacity=20, num_envs=2, batch_size=20_000, seq_len=3)
+    s = buf.sample(_fill(buf, t), jax.random.key(1), jnp.int32(t))
+    age = (t - 1) - np.asarray(s.action[:, -1]) // 100
+    assert age.min() == 0 and age.max() == min(t, 20) - 3
+    assert abs(age.mean() - buf.mean_age(t)) < 0.1

@@ -108,6 +108,13 @@ class Buffer(NamedTuple):
 
         return jax.lax.cond(t > 0, gather, nothing, state.data)
 
+    def mean_age(self, t: int) -> float:
+        """How many vectorised steps before the newest one a sampled window ends, on
+        average, once ``t`` steps are written: the end is uniform over the last
+        ``min(t, T) - S + 1`` steps, so the mean is ``(min(t, T) - S) / 2``. With
+        ``context=stored`` it is how old a sampled context is (the acting net's at write)."""
+        return max(min(t, self.capacity) - self.seq_len, 0) / 2
+
 
 def make_buffer(buffer_size: int, num_envs: int, batch_size: int, seq_len: int) -> Buffer:
     """``buffer_size`` transitions in all, ``buffer_size // num_envs`` per env."""
