@@ -41,13 +41,17 @@ _MINATAR_SCHEDULE = dict(num_envs=1, batch_size=32, train_every=1, target_update
 _MINATAR_OPT = dict(optimizer="rmsprop", lr=2.5e-4, loss="huber")
 # the AD reference's context: the stack re-run over the 10 steps before each sample
 _BURN_IN = dict(context="burn_in", context_len=10)
+# the MinAtar cpu preset's exploration before session 14 (epsilon over 10% of the run; the
+# preset now anneals over half): pinned in the sweeps run under it, so that a run not made
+# yet is comparable with the ones made
+_EPS_BEFORE_S14 = dict(eps_fraction=0.1)
 
 SWEEPS = {
     "asterix": Sweep(
         "asterix",
         "Why the cpu preset does not learn Asterix while dqn_minatar does, in the same harness: move the "
         "settings one at a time between the two.",
-        dict(env="asterix", total_steps=1_000_000, num_seeds=2, checkpoint_every=250_000),
+        dict(env="asterix", total_steps=1_000_000, num_seeds=2, checkpoint_every=250_000, **_EPS_BEFORE_S14),
         {
             # control: dqn_minatar with its own preset (1 env, batch 32 every step, target 1000, RMSprop, Huber)
             "conv-minatar": dict(agent="dqn_minatar"),
@@ -148,6 +152,7 @@ SWEEPS = {
             batch_size=512,
             train_every=2,
             target_update_every=1000,
+            **_EPS_BEFORE_S14,
         ),
         {
             "lf-nofwd": dict(forward_connections=False),  # no context at all
@@ -163,7 +168,7 @@ SWEEPS = {
         "breakout",
         "The default run's game (python -m lfjax.train env=breakout: the cpu preset, 700k steps) with and "
         "without Q = <w, h>/sqrt(W), 2 seeds each.",
-        dict(env="breakout", agent="lf", total_steps=700_000, num_seeds=2, checkpoint_every=350_000),
+        dict(env="breakout", agent="lf", total_steps=700_000, num_seeds=2, checkpoint_every=350_000, **_EPS_BEFORE_S14),
         {
             "lf": dict(),
             "lf-scaled-q": dict(scaled_q=True),
