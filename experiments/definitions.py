@@ -12,10 +12,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from lfjax.env_names import is_gymnasium
+
 MINATAR_GAMES = ("breakout", "asterix", "freeway", "space_invaders", "seaquest")
 CLASSIC_GAMES = ("cartpole", "acrobot", "mountain_car", "lunar_lander")
 # the classic tasks gymnax steps; LunarLander (Box2D) is stepped on the host (lfjax.host_env)
-GYMNAX_CLASSIC = CLASSIC_GAMES[:3]
+GYMNAX_CLASSIC = tuple(g for g in CLASSIC_GAMES if not is_gymnasium(g))
 
 # variant -> config overrides (on top of the budget's preset). The single cell's
 # width is filled in by :func:`run_overrides`, which knows the preset and the env.
