@@ -19,8 +19,10 @@ import types
 import typing
 from dataclasses import dataclass, field
 
-from lfjax.env_names import env_family, resolve_env_name
+from lfjax.env_names import env_family, is_gymnasium, resolve_env_name
 from lfjax.errors import ConfigError
+
+DATA_AXIS = "data"  # the mesh axis a run's data shards lie on (Config.data_shards)
 
 AGENTS = ("lf", "ad", "dqn", "dqn_minatar")
 PRESETS = ("cpu", "paper")
@@ -135,6 +137,11 @@ class Config:
     # ((name, (v1, v2, ...)), ...): the grid of traced settings; CLI: sweep.lr=[1e-4,3e-4]
     sweep: tuple[tuple[str, tuple[float, ...]], ...] = ()
     devices: int = 0  # devices the runs are sharded over: 0 = all visible (all hosts' under jax.distributed)
+    # Data parallelism inside each run: its envs, replay and every update's batch split
+    # over this many devices, the gradients averaged across them (lax.pmean), so the
+    # parameters stay one set. A run on N shards is a run of the same distribution as on
+    # one, not the same numbers. The CLI splits the CPU into as many XLA devices.
+    data_shards: int = 1
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -631,6 +638,17 @@ def validate(cfg: Config) -> None:
             f"num_minibatches={cfg.num_minibatches} must divide rollout_steps*num_envs={n} (learner=pqn)",
         )
     _check(cfg.devices >= 0, f"devices={cfg.devices}: must be >= 0 (0 = all visible devices)")
+    if cfg.data_shards != 1:
+        n = cfg.data_shards
+        _check(n >= 1, f"data_shards={n}: must be >= 1 (1 = no data parallelism)")
+        _check(cfg.learner == "replay", f"data_shards={n} splits the replay; learner={cfg.learner} has none")
+        _check(
+            not is_gymnasium(cfg.env),
+            f"data_shards={n}: env={cfg.env} is stepped on the host; data parallelism needs a jax env",
+        )
+        for name in ("num_envs", "batch_size", "buffer_size"):
+            v = getattr(cfg, name)
+            _check(v % n == 0, f"data_shards={n} must divide {name}={v} (each shard holds 1/{n} of it)")
     for name, vals in cfg.sweep:
         for v in vals:  # every grid point must be a valid config of its own
             try:

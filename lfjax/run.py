@@ -103,7 +103,13 @@ def announce(s: driver.Setup, out: Path) -> None:
             f"lfjax: {s.grid.num_runs} runs ({len(s.grid.points)} grid points x {cfg.num_seeds} seeds) on "
             f"{layout.mesh.size} device(s), {jax.process_count()} process(es); this process runs "
             f"{mine[0] if mine else '-'}..{mine[-1] if mine else '-'}"
-            + (f"; padded to {layout.padded}" if layout.padded != s.grid.num_runs else ""),
+            + (f"; padded to {layout.padded}" if layout.padded != s.grid.num_runs else "")
+            + (
+                f"; data_shards={layout.data_shards}: each run's envs, replay and batch split over "
+                f"{layout.data_shards} devices"
+                if layout.data_shards > 1
+                else ""
+            ),
             flush=True,
         )
     if cfg.agent == "dqn":

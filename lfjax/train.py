@@ -11,13 +11,15 @@ from __future__ import annotations
 import sys
 
 if __name__ == "__main__":
-    # A multi-process launch must reach jax.distributed.initialize before
-    # anything touches the XLA backend, and importing gymnax (envs) does.
+    # A multi-process launch must reach jax.distributed.initialize, and data_shards
+    # the CPU's split into devices, before anything touches the XLA backend, and
+    # importing gymnax (envs) does.
     from lfjax.config import ConfigError
-    from lfjax.drivers.sharding import initialize_from_env
+    from lfjax.drivers.sharding import initialize_from_env, split_cpu_for_data_shards
 
     try:
         initialize_from_env()
+        split_cpu_for_data_shards(sys.argv[1:])
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
         sys.exit(2)

@@ -7,6 +7,9 @@ from typing import Any, NamedTuple
 
 import jax
 import optax
+from jax.flatten_util import ravel_pytree
+
+from lfjax.config import DATA_AXIS
 
 
 class UpdateMetrics(NamedTuple):
@@ -43,6 +46,21 @@ class Agent(NamedTuple):
     seq_len: int  # S of a sampled window
     num_params: int  # trainable parameters (padding excluded)
     fit: Callable[..., tuple[Any, Any, UpdateMetrics]] | None = None
+
+
+def mean_over_shards(cfg, grads):
+    """The gradients averaged over the run's data shards (``cfg.data_shards``; as
+    they are with one): each shard's is the mean over its part of the batch, so
+    their mean is the whole batch's gradient and every shard takes the same step.
+
+    One all-reduce of all leaves flattened into one vector: on XLA CPU each
+    collective costs ~70 us of rendezvous whatever its size, and a pytree's
+    ``pmean`` is one per leaf (20 leaves: 1.6 ms against 0.15 flattened).
+    """
+    if cfg.data_shards == 1:
+        return grads
+    flat, unflatten = ravel_pytree(grads)
+    return unflatten(jax.lax.pmean(flat, DATA_AXIS))
 
 
 def make_optimizer(cfg) -> optax.GradientTransformation:

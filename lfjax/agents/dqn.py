@@ -8,7 +8,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from lfjax.agents.base import Agent, UpdateMetrics, apply_updates, count_params, make_optimizer
+from lfjax.agents.base import Agent, UpdateMetrics, apply_updates, count_params, make_optimizer, mean_over_shards
 from lfjax.kernels import losses
 from lfjax.kernels.dense import dense, dense_dot_general
 from lfjax.kernels.replay import Transition
@@ -135,7 +135,7 @@ def make_dqn_agent(cfg, obs_dim: int, obs_shape: tuple[int, ...], num_actions: i
             return jnp.mean(losses.td_loss(td, cfg.loss)), jnp.mean(q_taken)
 
         (loss, q_mean), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)
-        direction, opt_state = opt.update(grads, opt_state, params)
+        direction, opt_state = opt.update(mean_over_shards(cfg, grads), opt_state, params)
         params = apply_updates(params, direction, lr)
         return params, opt_state, UpdateMetrics(loss=loss[None], q_mean=q_mean[None])
 

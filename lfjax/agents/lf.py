@@ -30,7 +30,7 @@ from functools import partial
 import jax
 import jax.numpy as jnp
 
-from lfjax.agents.base import Agent, UpdateMetrics, apply_updates, make_optimizer
+from lfjax.agents.base import Agent, UpdateMetrics, apply_updates, make_optimizer, mean_over_shards
 from lfjax.kernels import losses
 from lfjax.kernels.cells import CellSpec, cell_apply, init_cell
 from lfjax.kernels.network import (
@@ -305,7 +305,7 @@ def make_lf_agent(cfg, obs_dim: int, num_actions: int) -> Agent:
         lr, gamma = (cfg.lr, cfg.gamma) if hyper is None else (hyper.lr, hyper.gamma)
         u, a, y = prepare(params, target_params, spec, batch, gamma, cfg.double_q, mode)
         grads, loss, q_mean = local_grads(params, spec, u, a, y, cfg.loss)
-        params, opt_state = apply_stacked(params, opt_state, grads, lr)
+        params, opt_state = apply_stacked(params, opt_state, mean_over_shards(cfg, grads), lr)
         return params, opt_state, UpdateMetrics(loss=loss, q_mean=q_mean)
 
     def apply_stacked(params, opt_state, grads, lr):
@@ -323,7 +323,8 @@ def make_lf_agent(cfg, obs_dim: int, num_actions: int) -> Agent:
     def update_cells(params, target_params, opt_state, batch: Transition, hyper=None):
         lr, gamma = (cfg.lr, cfg.gamma) if hyper is None else (hyper.lr, hyper.gamma)
         grads, loss, q_mean = cell_grads(params, target_params, batch, gamma)
-        params, opt_state = apply_cells(params, opt_state, grads, lr)
+        # data shards: every cell's gradient in one all-reduce (each cell's stays its own)
+        params, opt_state = apply_cells(params, opt_state, mean_over_shards(cfg, grads), lr)
         return params, opt_state, UpdateMetrics(loss=loss, q_mean=q_mean)
 
     def apply_cells(params, opt_state, grads, lr):

@@ -30,6 +30,7 @@ from typing import Any, NamedTuple
 
 import jax
 import numpy as np
+from jax.sharding import PartitionSpec as P
 from tqdm import tqdm
 
 from lfjax.config import Config
@@ -75,10 +76,15 @@ def sharded_fns(trainer: Trainer, layout: sharding.Layout, donate: bool = True) 
     # the cpu preset is ~0.2 GB per seed; on 2 cores that was most of a short
     # chunk's time (benchmarks.throughput, seed scaling).
     consumed = (0,) if donate else ()
+    st = sharding.state_specs(layout, TrainState)  # data shards: each holds its envs' part
+
+    def chunk_fn(fn):
+        return sharding.shard_runs(layout, fn, (st, False), donate=consumed, out_specs=(st, P("runs")))
+
     return RunFns(
-        init=sharding.shard_runs(layout, init, (True, True)),
-        warmup_chunk=sharding.shard_runs(layout, trainer.warmup_chunk, (True, False), donate=consumed),
-        train_chunk=sharding.shard_runs(layout, trainer.train_chunk, (True, False), donate=consumed),
+        init=sharding.shard_runs(layout, init, (True, True), out_specs=st),
+        warmup_chunk=chunk_fn(trainer.warmup_chunk),
+        train_chunk=chunk_fn(trainer.train_chunk),
         evaluate=sharding.shard_runs(layout, evaluate, (True, True)),
     )
 
@@ -128,7 +134,7 @@ def setup(cfg: Config, donate: bool = True) -> Setup:
     """Everything a run needs before its first chunk; nothing is compiled yet."""
     trainer = make_trainer(cfg)
     grid = run_grid(cfg)
-    layout = sharding.make_layout(grid.num_runs, cfg.devices)
+    layout = sharding.make_layout(grid.num_runs, cfg.devices, cfg.data_shards)
     key_data, hyper = run_inputs(cfg, grid, layout)
     return Setup(cfg, trainer, grid, layout, sharded_fns(trainer, layout, donate), key_data, hyper)
 

@@ -1,7 +1,11 @@
 """The run axis (grid points x seeds) sharded over devices and hosts.
 
 Runs are independent, so the program is ``shard_map(vmap(fn))`` over a 1-D
-mesh ``("runs",)``: every device runs its block of runs, no collectives. The
+mesh ``("runs",)``: every device runs its block of runs, no collectives.
+With ``data_shards=N`` the mesh is ``("runs", "data")``, N devices per block of
+runs: each holds 1/N of every run's envs and replay (the leaves
+:func:`state_specs` names) and a copy of its parameters, and the only
+collectives are the data axis's (gradients, episode counts). The
 mesh spans ``jax.devices()``, i.e. every host's devices once
 ``jax.distributed.initialize`` has run (:func:`initialize_from_env`); each
 process then reads and writes only the rows its own devices hold
@@ -19,6 +23,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
+from lfjax.config import DATA_AXIS
 from lfjax.errors import ConfigError
 
 ENV_VARS = ("LFJAX_COORDINATOR", "LFJAX_NUM_PROCESSES", "LFJAX_PROCESS_ID")
@@ -68,6 +73,26 @@ def split_cpu(n: int, strict: bool = True) -> int:
     return len(jax.devices())
 
 
+def split_cpu_for_data_shards(argv: list[str]) -> None:
+    """The CLI's split of the CPU for ``data_shards=N`` (also a resumed run's, from its
+    config.json): ``N x devices`` XLA devices, before the backend starts. Anything
+    it cannot read is left to the CLI's own parsing, which names what is wrong."""
+    import json
+    from pathlib import Path
+
+    from lfjax.config import parse_overrides
+
+    try:
+        over = parse_overrides(argv)
+        if over.get("resume"):
+            over = json.loads((Path(over["resume"]) / "config.json").read_text())
+        n, runs = int(over.get("data_shards", 1)), int(over.get("devices", 0))
+    except (ConfigError, OSError, ValueError, TypeError):
+        return
+    if n > 1 and not _initialized():
+        split_cpu(n * max(runs, 1), strict=False)
+
+
 def devices_for(num_runs: int, visible: int) -> int:
     """The most devices (at most ``visible``) that ``num_runs`` runs fill without padding."""
     return max(d for d in range(1, min(num_runs, visible) + 1) if num_runs % d == 0)
@@ -89,6 +114,10 @@ class Layout(NamedTuple):
     hi: int
 
     @property
+    def data_shards(self) -> int:
+        return self.mesh.shape.get(DATA_AXIS, 1)
+
+    @property
     def sharding(self) -> NamedSharding:
         return NamedSharding(self.mesh, P("runs"))
 
@@ -98,9 +127,26 @@ class Layout(NamedTuple):
         return range(self.lo, min(self.hi, self.num_runs))
 
 
-def make_layout(num_runs: int, devices: int = 0) -> Layout:
-    """``devices``: 0 = every visible device (all hosts'), N = the first N (one process only)."""
+def make_layout(num_runs: int, devices: int = 0, data_shards: int = 1) -> Layout:
+    """``devices``: the devices the runs are sharded over, 0 = every visible device (all
+    hosts'), N = the first N (one process only); each of them takes ``data_shards``
+    devices (one process only), so ``devices x data_shards`` in all."""
     devs = jax.devices()
+    if data_shards > 1:
+        if jax.process_count() > 1:
+            raise ConfigError(f"data_shards={data_shards}: one process only ({jax.process_count()} running)")
+        have = len(devs)
+        if have < data_shards or devices * data_shards > have:
+            need = max(devices, 1) * data_shards
+            raise ConfigError(
+                f"data_shards={data_shards}: needs {need} devices, {have} visible ({devs[0].platform}); on a CPU "
+                "split it first (python -m lfjax.train does; in Python: lfjax.drivers.sharding.split_cpu)"
+            )
+        groups = devices or have // data_shards
+        devs = devs[: groups * data_shards]
+        mesh = Mesh(np.asarray(devs).reshape(groups, data_shards), ("runs", DATA_AXIS))
+        padded = -(-num_runs // groups) * groups
+        return Layout(mesh, num_runs, padded, 0, padded)
     if devices:
         if devices > len(devs):
             raise ConfigError(f"devices={devices}: only {len(devs)} visible ({devs[0].platform})")
@@ -113,6 +159,23 @@ def make_layout(num_runs: int, devices: int = 0) -> Layout:
     per = padded // d
     mine = [i for i, dev in enumerate(devs) if dev.process_index == jax.process_index()]
     return Layout(mesh, num_runs, padded, mine[0] * per, (mine[-1] + 1) * per)
+
+
+def state_specs(layout: Layout, state_type):
+    """The partition of a run's state (a ``TrainState`` of ``[R, ...]`` leaves), as a
+    pytree prefix of it: the run axis over ``"runs"``; with data shards, also every
+    env's leaves (axis 1, after the run axis) and the replay's (``[R, T, E, ...]``:
+    axis 2) over ``"data"``. Everything else (parameters, optimiser, counters, key)
+    is the same on every shard."""
+    runs = P("runs")
+    if layout.data_shards == 1:
+        return runs
+    env = P("runs", DATA_AXIS)
+    per_env = dict(env_state=env, obs=env, context=env, is_first=env, ep_return=env, ep_length=env)
+    return state_type(
+        **{f: per_env.get(f, runs) for f in state_type._fields if f != "buffer_state"},
+        buffer_state=P("runs", None, DATA_AXIS),
+    )
 
 
 def pad_rows(layout: Layout, x: np.ndarray) -> np.ndarray:
@@ -145,6 +208,8 @@ def local(layout: Layout, tree):
     """Sharded arrays -> numpy of this process's rows ``[hi - lo, ...]``, in order."""
 
     def get(x):
+        if jax.process_count() == 1:  # every row is here (data shards: across devices)
+            return np.asarray(x)
         shards = sorted(x.addressable_shards, key=lambda s: s.index[0].start or 0)
         seen, parts = set(), []
         for s in shards:  # a replicated axis would repeat rows: keep each block once
@@ -157,16 +222,23 @@ def local(layout: Layout, tree):
     return jax.tree.map(get, tree)
 
 
-def shard_runs(layout: Layout, fn, batched_args: tuple[bool, ...], donate: tuple[int, ...] = ()):
-    """``jit(shard_map(vmap(fn)))``: arguments flagged True carry the run axis,
-    the others (e.g. a chunk index) are the same for every run; arguments in
-    ``donate`` are consumed by the call (their buffers become the outputs')."""
-    in_axes = tuple(0 if b else None for b in batched_args)
-    specs = tuple(P("runs") if b else P() for b in batched_args)
-    # no collectives: runs never talk, so the replication checks have nothing to check
+def shard_runs(layout: Layout, fn, batched_args: tuple, donate: tuple[int, ...] = (), out_specs=None):
+    """``jit(shard_map(vmap(fn)))``: arguments flagged True carry the run axis, the
+    others (e.g. a chunk index) are the same for every run; an argument given a
+    PartitionSpec (or a pytree prefix of them, :func:`state_specs`) carries the run
+    axis sharded so. ``out_specs``: the outputs' (default: the run axis). Arguments
+    in ``donate`` are consumed by the call (their buffers become the outputs')."""
+    in_axes = tuple(None if b is False else 0 for b in batched_args)
+    specs = tuple(P("runs") if b is True else P() if b is False else b for b in batched_args)
+    # runs never talk and data shards hold one set of parameters (pmean'd gradients),
+    # so the replication checks have nothing to check
     return jax.jit(
         jax.shard_map(
-            jax.vmap(fn, in_axes=in_axes), mesh=layout.mesh, in_specs=specs, out_specs=P("runs"), check_vma=False
+            jax.vmap(fn, in_axes=in_axes),
+            mesh=layout.mesh,
+            in_specs=specs,
+            out_specs=P("runs") if out_specs is None else out_specs,
+            check_vma=False,
         ),
         donate_argnums=donate,
     )

@@ -28,7 +28,7 @@ import numpy as np
 
 from lfjax import envs
 from lfjax.agents import Agent, make_agent
-from lfjax.config import Config, RunShape, run_shape
+from lfjax.config import DATA_AXIS, Config, RunShape, run_shape
 from lfjax.hyper import Hyper
 from lfjax.kernels import replay
 
@@ -112,6 +112,38 @@ class Static(NamedTuple):
     heads: jax.Array  # [P, C] weights over cells' Q-values per head
     act_weights: jax.Array  # [C] heads[0]: the acting head
     total_updates: int  # updates of the whole run (the linear lr decay's horizon)
+    # this shard's envs: num_envs / data_shards (all of them without data parallelism)
+    local_envs: int
+
+
+# ---------------------------------------------------------------------------
+# Data shards (cfg.data_shards): one run's envs, replay and batch over devices
+# ---------------------------------------------------------------------------
+
+
+def sharded(static: Static) -> bool:
+    return static.cfg.data_shards > 1
+
+
+def local_key(static: Static, key: jax.Array) -> jax.Array:
+    """A key of this shard's own: the state's key is the same on every shard (it
+    advances alike), so what each shard draws (its envs' dice, its half of the batch)
+    is folded with the shard's index; ``key`` itself without data shards."""
+    return jax.random.fold_in(key, jax.lax.axis_index(DATA_AXIS)) if sharded(static) else key
+
+
+def shards_sum(static: Static, x):
+    """A per-shard count or sum (episodes, returns) as the run's."""
+    return jax.lax.psum(x, DATA_AXIS) if sharded(static) else x
+
+
+def shards_mean(static: Static, x):
+    """A per-shard mean over equal parts (an update's loss) as the run's."""
+    return jax.lax.pmean(x, DATA_AXIS) if sharded(static) else x
+
+
+def shards_max(static: Static, x):
+    return jax.lax.pmax(x, DATA_AXIS) if sharded(static) else x
 
 
 # ---------------------------------------------------------------------------
@@ -206,13 +238,20 @@ def make_static(cfg: Config, env: envs.EnvSpec | None = None) -> Static:
         shape=shape,
         env=env,
         agent=agent,
-        buffer=replay.make_buffer(cfg.buffer_size, cfg.num_envs, cfg.batch_size, agent.seq_len),
+        # a shard's part: 1/data_shards of the envs, the transitions and each batch
+        buffer=replay.make_buffer(
+            cfg.buffer_size // cfg.data_shards,
+            cfg.num_envs // cfg.data_shards,
+            cfg.batch_size // cfg.data_shards,
+            agent.seq_len,
+        ),
         # the replay warm-up acts at eps_start: the anneal starts with the first update
         epsilon=linear_epsilon(shape.total_steps, shape.warmup_chunks * shape.chunk_steps),
         head_names=head_names,
         heads=jnp.asarray(heads),
         act_weights=jnp.asarray(heads[0]),
         total_updates=trained * shape.blocks_per_chunk * shape.updates_per_block,
+        local_envs=cfg.num_envs // cfg.data_shards,
     )
 
 
@@ -241,15 +280,15 @@ def env_step(static: Static, ts: TrainState) -> tuple[TrainState, EnvStep, StepS
     """One step of every env, epsilon-greedy on the acting head at the schedule's
     epsilon: ``(state after, EnvStep [E, ...], StepStats)``.
 
-    Advances ``env_steps`` by ``E``; where an episode ended (terminated or
+    Advances ``env_steps`` by ``E`` (all shards' envs: the count is the run's); where an episode ended (terminated or
     truncated) the env has reset, its context h is zeroed, ``is_first`` is set and
     its return and length restart from 0. ``EnvStep.next_context`` keeps h_t from
     before that reset: the context the final observation is seen in.
     """
-    n_env = static.cfg.num_envs
-    chex.assert_shape([ts.is_first, ts.ep_return, ts.ep_length], (n_env,))
+    chex.assert_shape([ts.is_first, ts.ep_return, ts.ep_length], (static.local_envs,))
     chex.assert_rank(ts.obs, 2)
     key, k_act, k_env = jax.random.split(ts.key, 3)
+    k_act, k_env = local_key(static, k_act), local_key(static, k_env)
     eps = static.epsilon(ts.env_steps, ts.hyper)
     action, ctx_new = act(static, ts.params, ts.context, ts.obs, static.act_weights, eps, k_act)
     obs, env_state, reward, terminated, truncated, final_obs = envs.step(static.env, k_env, ts.env_state, action)
@@ -281,7 +320,7 @@ def env_step(static: Static, ts: TrainState) -> tuple[TrainState, EnvStep, StepS
         is_first=done,
         ep_return=jnp.where(done, 0.0, ep_return),
         ep_length=jnp.where(done, 0, ep_length),
-        env_steps=ts.env_steps + n_env,
+        env_steps=ts.env_steps + static.cfg.num_envs,
         key=key,
     )
     return ts, step, stats

@@ -60,9 +60,13 @@ from lfjax.learners.rollout import (
     epsilon_greedy,
     evaluate,
     linear_epsilon,
+    local_key,
     lr_scale,
     make_static,
     policy_heads,
+    shards_max,
+    shards_mean,
+    shards_sum,
     sum_steps,
 )
 
@@ -169,11 +173,11 @@ def init_state(static: Static, key: jax.Array, hyper: Hyper | None = None) -> Tr
     """A fresh run: parameters, optimiser state, ``E`` reset envs with zero contexts;
     an empty replay and target network for the replay learner (``()`` for pqn).
     ``hyper`` None: the config's values (:func:`lfjax.hyper.from_config`)."""
-    cfg, agent, n_env = static.cfg, static.agent, static.cfg.num_envs
+    cfg, agent, n_env = static.cfg, static.agent, static.local_envs
     use_replay = cfg.learner == "replay"
     k_param, k_env, k_run = jax.random.split(key, 3)
-    params = agent.init(k_param)
-    obs, env_state = envs.reset(static.env, k_env, n_env)
+    params = agent.init(k_param)  # the same on every data shard: one set of parameters
+    obs, env_state = envs.reset(static.env, local_key(static, k_env), n_env)
     item = replay.example_item(static.env.obs_dim, static.env.obs_dtype, agent.context_shape)
     return TrainState(
         params=params,
@@ -231,7 +235,7 @@ def update_step(static: Static, ts: TrainState, t_written: jax.Array) -> tuple[T
     steps (``lr_decay=linear``: lr scaled by :func:`lfjax.learners.rollout.lr_scale`);
     UpdateMetrics leaves ``[C]``."""
     key, k_sample = jax.random.split(ts.key)
-    batch = static.buffer.sample(ts.buffer_state, k_sample, t_written)
+    batch = static.buffer.sample(ts.buffer_state, local_key(static, k_sample), t_written)
     hyper = ts.hyper
     if static.cfg.lr_decay == "linear":
         hyper = hyper._replace(lr=hyper.lr * lr_scale(static, ts.num_updates))
@@ -287,6 +291,16 @@ def chunk(
     t0 = index * shape.blocks_per_chunk * shape.acts_per_block
     block_t0 = t0 + shape.acts_per_block * jnp.arange(shape.blocks_per_chunk)
     ts, b = jax.lax.scan(block, ts, block_t0)  # BlockStats [blocks_per_chunk, ...]
+    # data shards: the counts and sums of every shard's envs, the mean of the shards'
+    # losses (each a mean over its part of the batch); once per chunk, not per update
+    b = b._replace(
+        episodes=shards_sum(static, b.episodes),
+        return_sum=shards_sum(static, b.return_sum),
+        length_sum=shards_sum(static, b.length_sum),
+        h_norm=shards_max(static, b.h_norm),
+        loss_sum=shards_mean(static, b.loss_sum),
+        q_sum=shards_mean(static, b.q_sum),
+    )
     n_ep_total = jnp.sum(b.episodes)
     n_upd_total = shape.blocks_per_chunk * shape.updates_per_block
     nan = jnp.float32(jnp.nan)

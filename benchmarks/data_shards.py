@@ -1,0 +1,91 @@
+"""One run on one CPU device against the same run split over data shards.
+
+    python -m benchmarks.data_shards [--env breakout] [--agent lf] [--shards 2] [--rounds 3] [--chunks 3]
+                                     [--out FILE]
+
+A single-seed run (the default ``python -m lfjax.train env=breakout``) is one
+stream of ops on one XLA CPU device, and the cpu preset's ops are too small for
+XLA's own threads: on a 2-core machine one core idles. ``data_shards=N`` splits
+the run's envs, replay and every update's batch over N forced host devices and
+averages the gradients across them (``lfjax.config.Config.data_shards``). This
+times the cpu preset's train chunks (after warm-up and compile) at
+``data_shards=1`` on one device and at ``data_shards=N`` on N, one child process
+per setting (a process's device count is fixed when XLA starts), the two
+alternated for ``--rounds`` rounds so that a drift of the machine's speed moves
+both alike; each round's figure is the median of ``--chunks`` chunks. Prints
+(and with ``--out`` writes) one JSON object: env steps per second per round,
+the medians, and their ratio.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+from pathlib import Path
+
+
+def measure(env: str, agent: str, shards: int, chunks: int) -> dict:
+    # imported here: the parent process only launches the children
+    from benchmarks.throughput import timed_chunks
+    from lfjax.config import make_config
+
+    cfg = make_config(env=env, agent=agent, preset="cpu", num_seeds=1, data_shards=shards, progress=False)
+    return dict(data_shards=shards, **timed_chunks(cfg, chunks))
+
+
+def child(env: str, agent: str, shards: int, chunks: int) -> dict:
+    args = [sys.executable, "-m", "benchmarks.data_shards", "--inner", str(shards)]
+    args += ["--env", env, "--agent", agent, "--chunks", str(chunks)]
+    flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={shards}".strip()
+    env_vars = dict(os.environ, XLA_FLAGS=flags, JAX_PLATFORMS="cpu")
+    res = subprocess.run(args, env=env_vars, capture_output=True, text=True)
+    if res.returncode != 0:
+        raise RuntimeError(f"data_shards={shards} failed: {res.stderr[-2000:]}")
+    return json.loads(res.stdout.strip().splitlines()[-1])
+
+
+def run(env: str, agent: str, shards: int, rounds: int, chunks: int) -> dict:
+    """Both settings alternated ``rounds`` times: the JSON this prints."""
+    rates: dict[int, list[float]] = {1: [], shards: []}
+    for _ in range(rounds):
+        for n in rates:
+            rates[n].append(child(env, agent, n, chunks)["env_steps_per_s"])
+    med = {n: statistics.median(r) for n, r in rates.items()}
+    return dict(
+        env=env,
+        agent=agent,
+        preset="cpu",
+        num_seeds=1,
+        cpu_count=os.cpu_count(),
+        env_steps_per_s_rounds={str(n): r for n, r in rates.items()},
+        env_steps_per_s={str(n): m for n, m in med.items()},
+        speedup=med[shards] / med[1],
+    )
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--env", default="breakout")
+    ap.add_argument("--agent", default="lf")
+    ap.add_argument("--shards", type=int, default=2)
+    ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--chunks", type=int, default=3)
+    ap.add_argument("--out", default="")
+    ap.add_argument("--inner", type=int, default=0, help=argparse.SUPPRESS)
+    a = ap.parse_args(argv)
+    if a.inner:
+        print(json.dumps(measure(a.env, a.agent, a.inner, a.chunks)))
+        return 0
+    res = run(a.env, a.agent, a.shards, a.rounds, a.chunks)
+    print(json.dumps(res))
+    if a.out:
+        Path(a.out).write_text(json.dumps(res, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,167 @@
+"""Data parallelism inside one run (``data_shards``): the whole batch's update from the
+shards' halves, one set of parameters, exact resume, the CLI, and what is refused.
+
+The multi-device checks run in subprocesses: a process's CPU device count is fixed
+when XLA starts, and this suite's processes have one (conftest)."""
+
+import json
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+from lfjax.config import ConfigError, make_config
+from tests.helpers import cli_check, cli_env, cli_train
+
+TINY = dict(
+    env="breakout",
+    preset="cpu",
+    total_steps=3000,
+    layers=(8, 6, 6),
+    dqn_layers=(16, 16),
+    num_envs=4,
+    batch_size=16,
+    buffer_size=2000,
+    learning_starts=500,
+    eval_episodes=2,
+    eval_max_steps=100,
+    progress=False,
+)
+
+
+def run_script(code: str, devices: int = 2, timeout: int = 600) -> list[str]:
+    env = cli_env(devices=devices)
+    out = subprocess.run(
+        [sys.executable, "-c", textwrap.dedent(code)], env=env, capture_output=True, text=True, timeout=timeout
+    )
+    assert out.returncode == 0, out.stderr[-3000:]
+    return out.stdout.strip().splitlines()
+
+
+UPDATE_ON_SHARDS = """
+    import jax, jax.numpy as jnp, numpy as np
+    from jax.sharding import Mesh, PartitionSpec as P
+    from lfjax.agents import make_agent
+    from lfjax.config import make_config
+    from lfjax.envs import make_env
+    from lfjax.kernels.replay import Transition
+
+    base = dict(env="breakout", preset="cpu", layers=(8, 6, 6), dqn_layers=(16, 16), batch_size=16,
+                num_envs=4, buffer_size=2000, max_grad_norm=1.0)
+    mesh = Mesh(np.asarray(jax.devices()[:2]), ("data",))
+    for agent, extra in (("lf", {}), ("lf", dict(layer_update="vmap")), ("ad", {}), ("dqn", {})):
+        env = make_env("breakout", 0.1, 0)
+        one = make_agent(make_config(base, agent=agent, **extra), env)
+        ks = jax.random.split(jax.random.key(1), 8)
+        params = one.init(ks[0])
+        b, s, d = 16, one.seq_len, env.obs_dim
+        ctx = None if one.context_shape is None else jnp.abs(jax.random.normal(ks[7], (b, s, *one.context_shape)))
+        batch = Transition(
+            obs=jax.random.bernoulli(ks[1], 0.2, (b, s, d)).astype(jnp.uint8),
+            action=jax.random.randint(ks[2], (b, s), 0, env.num_actions),
+            reward=jax.random.normal(ks[3], (b, s)),
+            terminated=jax.random.bernoulli(ks[4], 0.3, (b, s)),
+            next_obs=jax.random.bernoulli(ks[5], 0.2, (b, s, d)).astype(jnp.uint8),
+            is_first=jax.random.bernoulli(ks[6], 0.2, (b, s)),
+            context=ctx,
+        )
+        target = jax.tree.map(lambda x: x * 0.9, params)
+        whole, _, _ = one.update(params, target, one.init_opt(params), batch)
+        for shards in (2, 1):  # 1: the same split without the all-reduce (must differ)
+            ag = make_agent(make_config(base, agent=agent, data_shards=shards, **extra), env)
+            def on_shard(p, t, o, bt, ag=ag):  # each shard's parameters, stacked to compare them
+                return jax.tree.map(lambda x: x[None], ag.update(p, t, o, bt)[0])
+
+            f = jax.jit(jax.shard_map(on_shard, mesh=mesh, in_specs=(P(), P(), P(), P("data")),
+                                      out_specs=P("data"), check_vma=False))
+            got = f(params, target, ag.init_opt(params), batch)
+            err = max(float(jnp.max(jnp.abs(g[i] - w))) for g, w in zip(jax.tree.leaves(got),
+                      jax.tree.leaves(whole)) for i in range(2))
+            same = all(bool(jnp.all(g[0] == g[1])) for g in jax.tree.leaves(got))
+            print(agent, extra.get("layer_update", "-"), shards, f"{err:.3g}", same)
+"""
+
+
+def test_an_update_on_two_shards_is_the_whole_batchs_update():
+    rows = [line.split() for line in run_script(UPDATE_ON_SHARDS)]
+    assert len(rows) == 8
+    for agent, layout, shards, err, same in rows:
+        if shards == "2":  # the shards' mean gradient is the whole batch's: the same step, on both
+            assert float(err) < 1e-5 and same == "True", (agent, layout, err, same)
+        else:  # without it each shard steps on its half alone: the test can tell
+            assert float(err) > 1e-4 and same == "False", (agent, layout, err, same)
+
+
+DRIVEN = """
+    import jax, numpy as np
+    from lfjax.config import make_config
+    from lfjax.drivers import driver
+
+    cfg = make_config(%r, data_shards=2, num_seeds=2)
+    s = driver.setup(cfg)
+    print("mesh", dict(s.layout.mesh.shape))
+    straight = driver.drive(s, driver.initial(s))
+    host = driver.to_host(s.layout, straight.state)
+    print("envs", host.obs.shape[1], "replay", host.buffer_state.data.obs.shape[2])
+    print("env_steps", int(host.env_steps[0]), s.trainer.shape.total_steps)
+    # one set of parameters: every leaf the same on both devices, bit for bit
+    leaves = jax.tree.leaves(straight.state.params)
+    print("replicas_equal", all(np.array_equal(*[np.asarray(x.data) for x in l.addressable_shards]) for l in leaves))
+    # the two shards' envs are their own (their keys folded with the shard's index)
+    obs = np.asarray(host.buffer_state.data.obs)
+    print("shards_differ", not np.array_equal(obs[:, :, :2], obs[:, :, 2:]))
+    # resume: halfway through, to the host and back, to the end: the straight run's numbers
+    c = driver.initial(s)
+    for _ in range(s.trainer.shape.num_chunks // 2):
+        c, _ = driver.step(s, c)
+    c = driver.Carry(driver.from_host(s.layout, driver.to_host(s.layout, c.state)), c.chunk)
+    c = driver.drive(s, c)
+    a, b = jax.tree.leaves(driver.to_host(s.layout, c.state)), jax.tree.leaves(host)
+    print("resume_exact", all(np.array_equal(x, y) for x, y in zip(a, b)))
+"""
+
+
+def test_a_driven_run_on_two_shards_holds_one_set_of_parameters_and_resumes_exactly():
+    out = dict(line.split(" ", 1) for line in run_script(DRIVEN % (TINY,)))
+    assert out["mesh"] == "{'runs': 1, 'data': 2}"
+    assert out["envs"].split() == ["4", "replay", "4"]  # the host sees the run's 4 envs, whole
+    steps, total = out["env_steps"].split()
+    assert steps == total  # the count is the run's, all shards' envs
+    assert out["replicas_equal"] == "True"
+    assert out["shards_differ"] == "True"
+    assert out["resume_exact"] == "True"
+
+
+def test_the_cli_splits_the_cpu_for_data_shards(tmp_path):
+    args = [f"{k}={list(v) if isinstance(v, tuple) else v}" for k, v in TINY.items()]
+    proc = cli_train([*args, "data_shards=2", f"out={tmp_path}"], cli_env())  # one device to start with
+    out = cli_check(proc)
+    assert "data_shards=2: each run's envs, replay and batch split over 2 devices" in out
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["num_devices"] == 2 and summary["total_steps"] == 2996
+    assert json.loads((tmp_path / "config.json").read_text())["data_shards"] == 2
+
+
+@pytest.mark.parametrize(
+    "over, message",
+    [
+        (dict(data_shards=3), "data_shards=3 must divide num_envs=4 (each shard holds 1/3 of it)"),
+        (dict(data_shards=2, batch_size=15), "data_shards=2 must divide batch_size=15"),
+        (dict(data_shards=0), "data_shards=0: must be >= 1"),
+        (dict(data_shards=2, learner="pqn", env="cartpole"), "data_shards=2 splits the replay; learner=pqn has none"),
+        (dict(data_shards=2, env="lunar_lander"), "is stepped on the host"),
+    ],
+)
+def test_bad_data_shards_are_refused_in_one_line(over, message):
+    with pytest.raises(ConfigError, match=None) as e:
+        make_config(dict(TINY, **over))
+    assert message in str(e.value) and "\n" not in str(e.value)
+
+
+def test_too_few_devices_for_the_data_shards_is_a_clear_error():
+    from lfjax.drivers import driver
+
+    with pytest.raises(ConfigError) as e:
+        driver.setup(make_config(TINY, data_shards=2))  # this process has one CPU device
+    assert "data_shards=2: needs 2 devices, 1 visible (cpu)" in str(e.value)
