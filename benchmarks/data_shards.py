@@ -1,7 +1,7 @@
 """One run on one CPU device against the same run split over data shards.
 
     python -m benchmarks.data_shards [--env breakout] [--agent lf] [--shards 2] [--rounds 3] [--chunks 3]
-                                     [--out FILE]
+                                     [--bound] [--out FILE]
 
 A single-seed run (the default ``python -m lfjax.train env=breakout``) is one
 stream of ops on one XLA CPU device, and the cpu preset's ops are too small for
@@ -12,7 +12,12 @@ times the cpu preset's train chunks (after warm-up and compile) at
 ``data_shards=1`` on one device and at ``data_shards=N`` on N, one child process
 per setting (a process's device count is fixed when XLA starts), the two
 alternated for ``--rounds`` rounds so that a drift of the machine's speed moves
-both alike; each round's figure is the median of ``--chunks`` chunks. Prints
+both alike; each round's figure is the median of ``--chunks`` chunks.
+``--bound`` adds a third setting, what the split could give without its
+collectives: N independent seeds of 1/N of the run each (its envs, batch and
+``train_every``: the same work per device) sharded over N devices, no
+all-reduce; the gap between it and ``data_shards=N`` is what the per-update
+rendezvous costs. Prints
 (and with ``--out`` writes) one JSON object: env steps per second per round,
 the medians, and their ratio.
 """
@@ -28,18 +33,28 @@ import sys
 from pathlib import Path
 
 
-def measure(env: str, agent: str, shards: int, chunks: int) -> dict:
+def measure(env: str, agent: str, shards: int, chunks: int, bound: bool = False) -> dict:
     # imported here: the parent process only launches the children
     from benchmarks.throughput import timed_chunks
     from lfjax.config import make_config
 
     cfg = make_config(env=env, agent=agent, preset="cpu", num_seeds=1, data_shards=shards, progress=False)
-    return dict(data_shards=shards, **timed_chunks(cfg, chunks))
+    if bound:  # N seeds of 1/N of the run each, one per device, nothing shared
+        cfg = make_config(
+            cfg.to_dict(),
+            data_shards=1,
+            num_seeds=shards,
+            devices=shards,
+            num_envs=cfg.num_envs // shards,
+            batch_size=cfg.batch_size // shards,
+            train_every=max(1, cfg.train_every // shards),
+        )
+    return dict(data_shards=shards, bound=bound, **timed_chunks(cfg, chunks))
 
 
-def child(env: str, agent: str, shards: int, chunks: int) -> dict:
+def child(env: str, agent: str, shards: int, chunks: int, bound: bool = False) -> dict:
     args = [sys.executable, "-m", "benchmarks.data_shards", "--inner", str(shards)]
-    args += ["--env", env, "--agent", agent, "--chunks", str(chunks)]
+    args += ["--env", env, "--agent", agent, "--chunks", str(chunks)] + (["--bound"] if bound else [])
     flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={shards}".strip()
     env_vars = dict(os.environ, XLA_FLAGS=flags, JAX_PLATFORMS="cpu")
     res = subprocess.run(args, env=env_vars, capture_output=True, text=True)
@@ -48,23 +63,29 @@ def child(env: str, agent: str, shards: int, chunks: int) -> dict:
     return json.loads(res.stdout.strip().splitlines()[-1])
 
 
-def run(env: str, agent: str, shards: int, rounds: int, chunks: int) -> dict:
-    """Both settings alternated ``rounds`` times: the JSON this prints."""
-    rates: dict[int, list[float]] = {1: [], shards: []}
+def run(env: str, agent: str, shards: int, rounds: int, chunks: int, bound: bool = False) -> dict:
+    """The settings alternated ``rounds`` times: the JSON this prints."""
+    settings = {"1": (1, False), str(shards): (shards, False)}
+    if bound:
+        settings[f"{shards}-independent"] = (shards, True)
+    rates: dict[str, list[float]] = {k: [] for k in settings}
     for _ in range(rounds):
-        for n in rates:
-            rates[n].append(child(env, agent, n, chunks)["env_steps_per_s"])
-    med = {n: statistics.median(r) for n, r in rates.items()}
-    return dict(
+        for k, (n, b) in settings.items():
+            rates[k].append(child(env, agent, n, chunks, b)["env_steps_per_s"])
+    med = {k: statistics.median(r) for k, r in rates.items()}
+    res = dict(
         env=env,
         agent=agent,
         preset="cpu",
         num_seeds=1,
         cpu_count=os.cpu_count(),
-        env_steps_per_s_rounds={str(n): r for n, r in rates.items()},
-        env_steps_per_s={str(n): m for n, m in med.items()},
-        speedup=med[shards] / med[1],
+        env_steps_per_s_rounds=rates,
+        env_steps_per_s=med,
+        speedup=med[str(shards)] / med["1"],
     )
+    if bound:
+        res["speedup_without_collectives"] = med[f"{shards}-independent"] / med["1"]
+    return res
 
 
 def main(argv=None) -> int:
@@ -74,13 +95,14 @@ def main(argv=None) -> int:
     ap.add_argument("--shards", type=int, default=2)
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--chunks", type=int, default=3)
+    ap.add_argument("--bound", action="store_true", help="also the split without its collectives")
     ap.add_argument("--out", default="")
     ap.add_argument("--inner", type=int, default=0, help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
     if a.inner:
-        print(json.dumps(measure(a.env, a.agent, a.inner, a.chunks)))
+        print(json.dumps(measure(a.env, a.agent, a.inner, a.chunks, a.bound)))
         return 0
-    res = run(a.env, a.agent, a.shards, a.rounds, a.chunks)
+    res = run(a.env, a.agent, a.shards, a.rounds, a.chunks, a.bound)
     print(json.dumps(res))
     if a.out:
         Path(a.out).write_text(json.dumps(res, indent=2) + "\n")
