@@ -28,9 +28,10 @@ import argparse
 import json
 import os
 import statistics
-import subprocess
 import sys
 from pathlib import Path
+
+from benchmarks.seed_devices import child_json
 
 
 def measure(env: str, agent: str, shards: int, chunks: int, bound: bool = False) -> dict:
@@ -53,14 +54,8 @@ def measure(env: str, agent: str, shards: int, chunks: int, bound: bool = False)
 
 
 def child(env: str, agent: str, shards: int, chunks: int, bound: bool = False) -> dict:
-    args = [sys.executable, "-m", "benchmarks.data_shards", "--inner", str(shards)]
-    args += ["--env", env, "--agent", agent, "--chunks", str(chunks)] + (["--bound"] if bound else [])
-    flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={shards}".strip()
-    env_vars = dict(os.environ, XLA_FLAGS=flags, JAX_PLATFORMS="cpu")
-    res = subprocess.run(args, env=env_vars, capture_output=True, text=True)
-    if res.returncode != 0:
-        raise RuntimeError(f"data_shards={shards} failed: {res.stderr[-2000:]}")
-    return json.loads(res.stdout.strip().splitlines()[-1])
+    args = ["--inner", str(shards), "--env", env, "--agent", agent, "--chunks", str(chunks)]
+    return child_json("benchmarks.data_shards", args + (["--bound"] if bound else []), shards)
 
 
 def run(env: str, agent: str, shards: int, rounds: int, chunks: int, bound: bool = False) -> dict:

@@ -32,15 +32,19 @@ def measure(env: str, agent: str, seeds: int, devices: int, chunks: int) -> dict
     return dict(devices=devices, **timed_chunks(cfg, chunks))
 
 
-def child(env: str, agent: str, seeds: int, devices: int, chunks: int) -> dict:
-    args = [sys.executable, "-m", "benchmarks.seed_devices", "--inner", str(devices)]
-    args += ["--env", env, "--agent", agent, "--seeds", str(seeds), "--chunks", str(chunks)]
+def child_json(module: str, args: list[str], devices: int) -> dict:
+    """``python -m module args`` on ``devices`` forced host devices: its last stdout line as JSON."""
     flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={devices}".strip()
     env_vars = dict(os.environ, XLA_FLAGS=flags, JAX_PLATFORMS="cpu")
-    res = subprocess.run(args, env=env_vars, capture_output=True, text=True)
+    res = subprocess.run([sys.executable, "-m", module, *args], env=env_vars, capture_output=True, text=True)
     if res.returncode != 0:
-        raise RuntimeError(f"seed_devices (devices={devices}) failed: {res.stderr[-2000:]}")
+        raise RuntimeError(f"{module} {' '.join(args)} (devices={devices}) failed: {res.stderr[-2000:]}")
     return json.loads(res.stdout.strip().splitlines()[-1])
+
+
+def child(env: str, agent: str, seeds: int, devices: int, chunks: int) -> dict:
+    args = ["--inner", str(devices), "--env", env, "--agent", agent, "--seeds", str(seeds), "--chunks", str(chunks)]
+    return child_json("benchmarks.seed_devices", args, devices)
 
 
 def main(argv=None) -> int:
