@@ -165,3 +165,16 @@ def test_too_few_devices_for_the_data_shards_is_a_clear_error():
     with pytest.raises(ConfigError) as e:
         driver.setup(make_config(TINY, data_shards=2))  # this process has one CPU device
     assert "data_shards=2: needs 2 devices, 1 visible (cpu)" in str(e.value)
+
+
+def test_a_resumed_run_gets_its_data_shards_devices_from_its_config(tmp_path):
+    (tmp_path / "config.json").write_text(json.dumps(dict(make_config(TINY, data_shards=2).to_dict())))
+    code = f"""
+        import jax
+        from lfjax.drivers.sharding import split_cpu_for_data_shards
+        split_cpu_for_data_shards(["resume={tmp_path}", "progress=false"])
+        print(len(jax.devices()))
+    """
+    assert run_script(code, devices=None) == ["2"]
+    bad = 'from lfjax.drivers.sharding import split_cpu_for_data_shards as f; f(["resume=/nowhere"]); import jax\n'
+    assert run_script(bad + "print(len(jax.devices()))", devices=None) == ["1"]  # left to the CLI's error

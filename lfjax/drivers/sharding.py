@@ -15,7 +15,9 @@ device count is padded with copies of the last run, whose outputs are dropped.
 
 from __future__ import annotations
 
+import json
 import os
+from pathlib import Path
 from typing import NamedTuple
 
 import jax
@@ -23,7 +25,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from lfjax.config import DATA_AXIS
+from lfjax.config import DATA_AXIS, parse_overrides
 from lfjax.errors import ConfigError
 
 ENV_VARS = ("LFJAX_COORDINATOR", "LFJAX_NUM_PROCESSES", "LFJAX_PROCESS_ID")
@@ -77,11 +79,6 @@ def split_cpu_for_data_shards(argv: list[str]) -> None:
     """The CLI's split of the CPU for ``data_shards=N`` (also a resumed run's, from its
     config.json): ``N x devices`` XLA devices, before the backend starts. Anything
     it cannot read is left to the CLI's own parsing, which names what is wrong."""
-    import json
-    from pathlib import Path
-
-    from lfjax.config import parse_overrides
-
     try:
         over = parse_overrides(argv)
         if over.get("resume"):
