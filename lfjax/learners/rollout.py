@@ -233,6 +233,7 @@ def make_static(cfg: Config, env: envs.EnvSpec | None = None) -> Static:
     agent = make_agent(cfg, env)
     head_names, heads = policy_heads(agent.num_cells, cfg.act_on, cfg.eval_per_cell)
     trained = shape.num_chunks - shape.warmup_chunks
+    local_envs = cfg.num_envs // cfg.data_shards
     return Static(
         cfg=cfg,
         shape=shape,
@@ -240,10 +241,7 @@ def make_static(cfg: Config, env: envs.EnvSpec | None = None) -> Static:
         agent=agent,
         # a shard's part: 1/data_shards of the envs, the transitions and each batch
         buffer=replay.make_buffer(
-            cfg.buffer_size // cfg.data_shards,
-            cfg.num_envs // cfg.data_shards,
-            cfg.batch_size // cfg.data_shards,
-            agent.seq_len,
+            cfg.buffer_size // cfg.data_shards, local_envs, cfg.batch_size // cfg.data_shards, agent.seq_len
         ),
         # the replay warm-up acts at eps_start: the anneal starts with the first update
         epsilon=linear_epsilon(shape.total_steps, shape.warmup_chunks * shape.chunk_steps),
@@ -251,7 +249,7 @@ def make_static(cfg: Config, env: envs.EnvSpec | None = None) -> Static:
         heads=jnp.asarray(heads),
         act_weights=jnp.asarray(heads[0]),
         total_updates=trained * shape.blocks_per_chunk * shape.updates_per_block,
-        local_envs=cfg.num_envs // cfg.data_shards,
+        local_envs=local_envs,
     )
 
 
@@ -280,10 +278,11 @@ def env_step(static: Static, ts: TrainState) -> tuple[TrainState, EnvStep, StepS
     """One step of every env, epsilon-greedy on the acting head at the schedule's
     epsilon: ``(state after, EnvStep [E, ...], StepStats)``.
 
-    Advances ``env_steps`` by ``E`` (all shards' envs: the count is the run's); where an episode ended (terminated or
-    truncated) the env has reset, its context h is zeroed, ``is_first`` is set and
-    its return and length restart from 0. ``EnvStep.next_context`` keeps h_t from
-    before that reset: the context the final observation is seen in.
+    Advances ``env_steps`` by ``E`` (all shards' envs: the count is the run's);
+    where an episode ended (terminated or truncated) the env has reset, its
+    context h is zeroed, ``is_first`` is set and its return and length restart
+    from 0. ``EnvStep.next_context`` keeps h_t from before that reset: the
+    context the final observation is seen in.
     """
     chex.assert_shape([ts.is_first, ts.ep_return, ts.ep_length], (static.local_envs,))
     chex.assert_rank(ts.obs, 2)
