@@ -23,6 +23,7 @@ from lfjax.env_names import env_family, is_gymnasium, resolve_env_name
 from lfjax.errors import ConfigError
 
 DATA_AXIS = "data"  # the mesh axis a run's data shards lie on (Config.data_shards)
+AUTO = "auto"  # data_shards=auto: the command line's default, resolved before the Config
 
 AGENTS = ("lf", "ad", "dqn", "dqn_minatar")
 PRESETS = ("cpu", "paper")
@@ -140,7 +141,8 @@ class Config:
     # Data parallelism inside each run: its envs, replay and every update's batch split
     # over this many devices, the gradients averaged across them (lax.pmean), so the
     # parameters stay one set. A run on N shards is a run of the same distribution as on
-    # one, not the same numbers. The CLI splits the CPU into as many XLA devices.
+    # one, not the same numbers. The CLI splits the CPU into as many XLA devices; its
+    # own default is data_shards=auto (lfjax.drivers.sharding.resolve_data_shards).
     data_shards: int = 1
 
     def to_dict(self) -> dict:
@@ -452,6 +454,8 @@ def _parse_typed(key: str, raw: str, typ):
 def _parse_value(key: str, raw):
     if not isinstance(raw, str) or key == "sweep":  # sweep: see _normalise_sweep
         return raw
+    if (key, raw) == ("data_shards", AUTO):
+        raise ConfigError("data_shards='auto' is the command line's (python -m lfjax.train); here give a count")
     return _parse_typed(key, raw, _TYPES[key])
 
 
@@ -481,7 +485,8 @@ def parse_overrides(args: list[str]) -> dict:
             continue
         if key not in _FIELDS:
             raise _unknown_key(key)
-        out[key] = _parse_value(key, raw)
+        # auto: the command line's, resolved at its edge against the host (resolve_data_shards)
+        out[key] = AUTO if (key, raw) == ("data_shards", AUTO) else _parse_value(key, raw)
     if sweep:
         out["sweep"] = tuple(sweep)
     return out

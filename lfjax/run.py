@@ -27,7 +27,7 @@ from lfjax.agents.accounting import accounting, lf_accounting
 from lfjax.config import Config, ConfigError, make_config, parse_overrides, run_shape
 from lfjax.drivers import driver
 from lfjax.drivers.driver import check_finite
-from lfjax.drivers.sharding import initialize_from_env
+from lfjax.drivers.sharding import initialize_from_env, resolve_data_shards
 from lfjax.envs import make_env
 from lfjax.errors import Diverged
 from lfjax.io.store import EvalWriter, MetricsWriter, _mean, atomic_write_text, summarize_grid, train_returns
@@ -38,7 +38,8 @@ USAGE = """usage: python -m lfjax.train [key=value ...]
 
   env=breakout|asterix|freeway|space_invaders|seaquest|cartpole|acrobot|mountain_car
   agent=lf|ad|dqn|dqn_minatar   preset=cpu|paper   total_steps=N   num_seeds=N
-  seed=N   out=DIR   and every field of lfjax.config.Config (see README).
+  seed=N   out=DIR   data_shards=auto|N (auto: 2 for one seed on a 2+ core CPU)
+  and every field of lfjax.config.Config (see README).
 """
 
 
@@ -329,7 +330,9 @@ def run_cli(argv: list[str]) -> int:
         return 0
     try:
         initialize_from_env()  # LFJAX_COORDINATOR etc.: one process of a multi-host run
-        overrides = parse_overrides(argv)
+        # Past __main__'s split of the CPU (if any): what the backend has decides auto
+        cpus = len(jax.devices()) if jax.default_backend() == "cpu" else 0
+        overrides = resolve_data_shards(parse_overrides(argv), cpus)
         if overrides.get("resume"):
             cfg, out = resume_config(overrides)
         else:

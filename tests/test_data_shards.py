@@ -5,13 +5,15 @@ The multi-device checks run in subprocesses: a process's CPU device count is fix
 when XLA starts, and this suite's processes have one (conftest)."""
 
 import json
+import os
 import subprocess
 import sys
 import textwrap
 
 import pytest
 
-from lfjax.config import ConfigError, make_config
+from lfjax.config import ConfigError, make_config, parse_overrides
+from lfjax.drivers.sharding import resolve_data_shards
 from tests.helpers import cli_check, cli_env, cli_train
 
 TINY = dict(
@@ -133,14 +135,46 @@ def test_a_driven_run_on_two_shards_holds_one_set_of_parameters_and_resumes_exac
     assert out["resume_exact"] == "True"
 
 
-def test_the_cli_splits_the_cpu_for_data_shards(tmp_path):
+def test_the_cli_shards_one_seed_over_the_cpu_by_default(tmp_path):
+    # No data_shards given: the CLI's auto splits a >= 2-core CPU for the one run
+    n = 2 if len(os.sched_getaffinity(0)) >= 2 else 1
     args = [f"{k}={list(v) if isinstance(v, tuple) else v}" for k, v in TINY.items()]
-    proc = cli_train([*args, "data_shards=2", f"out={tmp_path}"], cli_env())  # one device to start with
-    out = cli_check(proc)
-    assert "data_shards=2: each run's envs, replay and batch split over 2 devices" in out
+    out = cli_check(cli_train([*args, f"out={tmp_path}"], cli_env()))  # one device to start with
+    assert ("data_shards=2: each run's envs, replay and batch split over 2 devices" in out) == (n == 2)
     summary = json.loads((tmp_path / "summary.json").read_text())
-    assert summary["num_devices"] == 2 and summary["total_steps"] == 2996
-    assert json.loads((tmp_path / "config.json").read_text())["data_shards"] == 2
+    assert summary["num_devices"] == n and summary["total_steps"] == 2996
+    assert json.loads((tmp_path / "config.json").read_text())["data_shards"] == n
+
+
+@pytest.mark.parametrize(
+    "over, cpus, shards",
+    [
+        ({}, 2, 2),
+        (dict(data_shards="auto"), 4, 2),
+        ({}, 1, 1),  # one core: nothing to split over
+        ({}, 0, 1),  # not a CPU backend
+        (dict(data_shards=1), 2, 1),  # given: kept
+        (dict(data_shards=4), 1, 4),
+        (dict(num_seeds=2), 2, 1),  # the seeds fill the cores
+        (dict(sweep=(("lr", (1e-4, 3e-4)),)), 2, 1),
+        (dict(batch_size=15), 2, 1),  # 2 does not divide it
+        (dict(env="lunar_lander"), 2, 1),  # host env
+        (dict(env="cartpole", learner="pqn"), 2, 1),
+    ],
+)
+def test_auto_data_shards_is_two_only_for_one_shardable_run_on_a_multicore_cpu(over, cpus, shards):
+    resolved = resolve_data_shards(dict(TINY, **over), cpus)
+    assert resolved["data_shards"] == shards
+    assert make_config(resolved).data_shards == shards
+    assert resolve_data_shards({"resume": "/x"}, 2) == {"resume": "/x"}  # its config.json decides
+
+
+def test_auto_is_the_command_lines_and_a_bad_key_still_names_itself():
+    assert parse_overrides(["data_shards=auto"]) == {"data_shards": "auto"}
+    with pytest.raises(ConfigError, match="is the command line.s"):
+        make_config(dict(TINY, data_shards="auto"))
+    with pytest.raises(ConfigError, match="lr="):
+        resolve_data_shards(dict(TINY, lr="x"), 2)
 
 
 @pytest.mark.parametrize(

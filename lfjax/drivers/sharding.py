@@ -25,8 +25,9 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from lfjax.config import DATA_AXIS, parse_overrides
+from lfjax.config import AUTO, DATA_AXIS, make_config, parse_overrides
 from lfjax.errors import ConfigError
+from lfjax.hyper import num_runs
 
 ENV_VARS = ("LFJAX_COORDINATOR", "LFJAX_NUM_PROCESSES", "LFJAX_PROCESS_ID")
 
@@ -76,18 +77,47 @@ def split_cpu(n: int, strict: bool = True) -> int:
 
 
 def split_cpu_for_data_shards(argv: list[str]) -> None:
-    """The CLI's split of the CPU for ``data_shards=N`` (also a resumed run's, from its
-    config.json): ``N x devices`` XLA devices, before the backend starts. Anything
-    it cannot read is left to the CLI's own parsing, which names what is wrong."""
+    """The CLI's split of the CPU for ``data_shards`` (given, ``auto``, or a resumed run's
+    from its config.json): ``N x devices`` XLA devices, before the backend starts.
+    Anything it cannot read is left to the CLI's own parsing, which names what is wrong."""
     try:
         over = parse_overrides(argv)
         if over.get("resume"):
             over = json.loads((Path(over["resume"]) / "config.json").read_text())
+        else:
+            over = resolve_data_shards(over, len(os.sched_getaffinity(0)))
         n, runs = int(over.get("data_shards", 1)), int(over.get("devices", 0))
     except (ConfigError, OSError, ValueError, TypeError):
         return
     if n > 1 and not _initialized():
         split_cpu(n * max(runs, 1), strict=False)
+
+
+# At 2 on 2 cores one seed trains 1.2-1.5x faster (benchmarks.data_shards); more
+# shards are untimed, and each adds a participant to every update's all-reduce.
+AUTO_SHARDS = 2
+
+
+def resolve_data_shards(overrides: dict, cpu_devices: int) -> dict:
+    """``overrides`` with ``data_shards=auto`` (the CLI's default: also when not given)
+    made a count: 2 where the run is one run (one seed, no grid) on a CPU of
+    ``cpu_devices >= 2`` devices (0: not a CPU backend), in one process, on the replay
+    learner and a jax env, with 2 dividing its envs, batch and buffer; else 1. Its
+    seeds would otherwise leave a core idle; several runs fill the cores themselves.
+    A resumed run keeps its config.json's count."""
+    if overrides.get("resume") or overrides.get("data_shards", AUTO) != AUTO:
+        return overrides
+    rest = {k: v for k, v in overrides.items() if k != "data_shards"}
+    n = 1
+    if cpu_devices >= AUTO_SHARDS and not _initialized():
+        cfg = make_config(rest)  # a bad key is reported here, as the CLI would
+        if num_runs(cfg) == 1 and cfg.devices in (0, 1):
+            try:
+                make_config(dict(rest, data_shards=AUTO_SHARDS))  # every other condition
+                n = AUTO_SHARDS
+            except ConfigError:
+                pass
+    return dict(rest, data_shards=n)
 
 
 def devices_for(num_runs: int, visible: int) -> int:
