@@ -16,10 +16,12 @@ if __name__ == "__main__":
     # importing gymnax (envs) does.
     from lfjax.config import ConfigError
     from lfjax.drivers.sharding import initialize_from_env, split_cpu_for_data_shards
+    from lfjax.io.cache import enable_compile_cache
 
     try:
         initialize_from_env()
         split_cpu_for_data_shards(sys.argv[1:])
+        enable_compile_cache()
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
         sys.exit(2)

@@ -109,6 +109,37 @@ def test_cli_matches_pure_train_and_is_reproducible(smoke_run):
         np.testing.assert_array_equal(a, b)
 
 
+def test_a_rerun_loads_its_programs_from_the_compile_cache_with_the_same_numbers(tmp_path):
+    import os
+
+    cache = tmp_path / "home" / "lfjax" / "xla"  # the default place, under XDG_CACHE_HOME
+    # jax caches only compiles over 1 s by default; the suite's -O0 programs are quicker
+    env = dict(os.environ, XDG_CACHE_HOME=str(tmp_path / "home"), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
+    for var in ("JAX_COMPILATION_CACHE_DIR", "LFJAX_COMPILE_CACHE"):
+        env.pop(var, None)
+    args = [*TINY[:-1], "num_seeds=1", "progress=false"]
+
+    def run(out, **extra):
+        res = subprocess.run(
+            [sys.executable, "-m", "lfjax.train", *args, f"out={out}"],
+            capture_output=True,
+            text=True,
+            timeout=600,
+            env=dict(env, **extra),
+        )
+        assert res.returncode == 0, res.stderr[-2000:]
+        return (out / "metrics.csv").read_text(), json.loads((out / "summary.json").read_text())
+
+    first, s1 = run(tmp_path / "a")
+    entries = sorted(p.name for p in cache.iterdir())
+    assert entries, "nothing written to the compile cache"
+    again, s2 = run(tmp_path / "b")
+    assert again == first and s2["final_return"] == s1["final_return"]
+    assert sorted(p.name for p in cache.iterdir()) == entries  # every program was found, none recompiled
+    run(tmp_path / "c", LFJAX_COMPILE_CACHE="off", XDG_CACHE_HOME=str(tmp_path / "other"))
+    assert not (tmp_path / "other" / "lfjax").exists()  # (matplotlib keeps its own cache there)
+
+
 def test_seed_i_does_not_depend_on_num_seeds():
     k2 = seed_keys(3, 2)
     k1 = seed_keys(3, 1)
