@@ -2,7 +2,8 @@
 
 A rerun of a program already compiled on this machine loads XLA's executable from
 disk instead of compiling it again: on 2 cores a short Breakout run's compile is
-about 13 s of its 25 (``python -m lfjax.train env=breakout total_steps=6992``, 2026-12-17).
+about 11 s of its 22.5 (``python -m lfjax.train env=breakout total_steps=6992``,
+2026-12-17: 11.3 s on the rerun).
 The numbers are the same: it is the same executable.
 """
 
