@@ -50,8 +50,7 @@ def random_batch(key, b, s, obs_dim, num_actions, ctx_shape=None):
 
 
 def cli_env(devices=None, **extra):
-    # a run compiles cold unless a test asks for the cache (test_cli), as on a first use
-    env = dict(os.environ, JAX_PLATFORMS="cpu", LFJAX_COMPILE_CACHE="off", **extra)
+    env = dict(os.environ, JAX_PLATFORMS="cpu", **extra)
     env.pop("XLA_FLAGS", None)  # also the suite's -O0 (conftest): these check float order as users compile
     if devices:
         env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
