@@ -1,6 +1,6 @@
 """Throughput on the current machine, side by side in one run.
 
-    python -m benchmarks.throughput            # full (about 10 minutes on 2 cores)
+    python -m benchmarks.throughput            # full (about 30 minutes on 2 cores, anchors included)
     python -m benchmarks.throughput --quick    # tiny sizes (the test suite's check)
 
 Writes ``benchmarks/results/<date>-<host>.json`` and ``benchmarks/RESULTS.md``
@@ -547,6 +547,16 @@ def main(argv=None):
         res["seed_devices"] = [seed_devices.run(env="breakout", agent=a, seeds=3, chunks=3) for a in ("lf", "ad")]
         print(res["seed_devices"], flush=True)
 
+    # 9. one seed on 1 device vs data_shards=2 (the CLI's default for one seed on 2+ cores),
+    # LF and its matched DQN alike (subprocesses, minutes: not in --quick)
+    if not q:
+        from benchmarks import data_shards
+
+        res["data_shards"] = [
+            data_shards.run(env="breakout", agent=a, shards=2, rounds=2, chunks=3) for a in ("lf", "dqn")
+        ]
+        print(res["data_shards"], flush=True)
+
     out = Path(args.out)
     (out / "results").mkdir(parents=True, exist_ok=True)
     stamp = datetime.date.today().isoformat()
@@ -574,6 +584,32 @@ def seed_devices_lines(results: list[dict]) -> list[str]:
             f"| {r['env']} | {r['agent']} | {r['seeds']} | {one['env_steps_per_s']:.0f} | "
             f"{split['env_steps_per_s']:.0f} | {r['speedup']:.2f}x |"
         )
+    return lines
+
+
+def data_shards_lines(results: list[dict]) -> list[str]:
+    """RESULTS.md's section from :func:`benchmarks.data_shards.run`'s results, and LF's
+    ratio to the matched DQN at each setting when both were run."""
+    lines = [
+        "",
+        "## One seed on 1 device vs `data_shards=2` (cpu preset, train chunks)",
+        "",
+        "`python -m benchmarks.data_shards`; `data_shards=auto`, the CLI's default, is 2 for one seed on 2+ cores.",
+        "",
+        "| env | agent | 1 device, env steps/s | data_shards=2 | speedup |",
+        "|---|---|---|---|---|",
+    ]
+    for r in results:
+        rate = r["env_steps_per_s"]
+        lines.append(f"| {r['env']} | {r['agent']} | {rate['1']:.0f} | {rate['2']:.0f} | {r['speedup']:.2f}x |")
+    by = {(r["env"], r["agent"]): r["env_steps_per_s"] for r in results}
+    for env in dict.fromkeys(e for e, _ in by):
+        if (env, "lf") in by and (env, "dqn") in by:
+            lf, dqn = by[(env, "lf")], by[(env, "dqn")]
+            lines += [
+                "",
+                f"LF / DQN on {env}: {lf['1'] / dqn['1']:.2f}x on 1 device, {lf['2'] / dqn['2']:.2f}x on 2 shards.",
+            ]
     return lines
 
 
@@ -646,6 +682,8 @@ def render_md(res, json_name):
     ]
     if "seed_devices" in res:
         lines += seed_devices_lines(res["seed_devices"])
+    if "data_shards" in res:
+        lines += data_shards_lines(res["data_shards"])
     if "sweep_devices" in res:
         sd = res["sweep_devices"]
         lines += [

@@ -156,3 +156,19 @@ def test_seed_devices_rows_render_from_a_recorded_result():
     lines = seed_devices_lines(rec["seed_devices"])
     assert lines[-2] == "| breakout | lf | 3 | 1576 | 2934 | 1.86x |"
     assert lines[-1] == "| asterix | ad | 2 | 962 | 1260 | 1.31x |"
+
+
+def test_data_shards_rows_render_from_a_recorded_result():
+    """The section throughput writes from benchmarks.data_shards (too slow for --quick)."""
+    from pathlib import Path
+
+    from benchmarks.throughput import data_shards_lines
+
+    rec = json.loads(
+        (Path(__file__).parents[1] / "benchmarks/results/2026-12-17-vm-data-shards-breakout-lf.json").read_text()
+    )
+    dqn = dict(rec, agent="dqn", env_steps_per_s={"1": 3192.16, "2": 3874.44})  # LF's rates x 2
+    lines = data_shards_lines([rec, dqn])
+    assert lines[7] == "| breakout | lf | 1596 | 1937 | 1.21x |"
+    assert lines[8] == "| breakout | dqn | 3192 | 3874 | 1.21x |"
+    assert lines[-1] == "LF / DQN on breakout: 0.50x on 1 device, 0.50x on 2 shards."
