@@ -1,6 +1,6 @@
 """Throughput on the current machine, side by side in one run.
 
-    python -m benchmarks.throughput            # full (40+ minutes on 2 cores, anchors included)
+    python -m benchmarks.throughput            # full (over 20 minutes on 2 cores with the anchors; ~26 on 2026-12-15)
     python -m benchmarks.throughput --quick    # tiny sizes (the test suite's check)
 
 Writes ``benchmarks/results/<date>-<host>.json`` and ``benchmarks/RESULTS.md``

@@ -12,6 +12,8 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+import jax
+
 ENV = "LFJAX_COMPILE_CACHE"  # a directory, or off
 OFF = ("", "0", "off", "false", "none")
 
@@ -24,8 +26,6 @@ def enable_compile_cache(environ=os.environ) -> str | None:
     """Point jax's persistent cache at ``$LFJAX_COMPILE_CACHE`` (unset: :func:`default_dir`;
     ``off``: none) before the first compile; returns the directory, or None. A cache
     directory already given to jax (``JAX_COMPILATION_CACHE_DIR``) stands."""
-    import jax
-
     if jax.config.jax_compilation_cache_dir:
         return jax.config.jax_compilation_cache_dir
     where = environ.get(ENV)
