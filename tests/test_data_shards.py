@@ -135,6 +135,35 @@ def test_a_driven_run_on_two_shards_holds_one_set_of_parameters_and_resumes_exac
     assert out["resume_exact"] == "True"
 
 
+COLLECTIVES = r"""
+    import re
+    from lfjax.config import make_config
+    from lfjax.drivers import driver
+
+    KINDS = "all-reduce|all-gather|reduce-scatter|all-to-all|collective-permute"
+    # the compiled chunk programs' collectives, per HLO computation: XLA CPU runs a
+    # computation's independent collectives at once, which can starve (CI, 2026-12-17)
+    for agent in ("lf", "dqn"):
+        s = driver.setup(make_config(%r, agent=agent, data_shards=2))
+        c = driver.initial(s)
+        for name in ("warmup_chunk", "train_chunk"):
+            text = getattr(s.fns, name).lower(c.state, 0).compile().as_text()
+            for comp in re.split(r"\n(?=\S)", text):  # a computation starts unindented
+                ops = re.findall(rf" ({KINDS})(?:-start)?\(", comp)
+                if ops:
+                    print(agent, name, comp.split("(", 1)[0].split()[-1], len(ops))
+"""
+
+
+def test_no_chunk_program_has_two_collectives_that_could_run_at_once():
+    rows = [line.split() for line in run_script(COLLECTIVES % (TINY,))]
+    assert rows, "no collective found: the check reads nothing"
+    for agent in ("lf", "dqn"):
+        mine = [r for r in rows if r[0] == agent]
+        assert {r[1] for r in mine} == {"warmup_chunk", "train_chunk"}, rows  # both gather their stats
+        assert all(r[3] == "1" for r in mine), rows
+
+
 def test_the_cli_shards_one_seed_over_the_cpu_by_default(tmp_path):
     # No data_shards given: the CLI's auto splits a >= 2-core CPU for the one run
     n = 2 if len(os.sched_getaffinity(0)) >= 2 else 1

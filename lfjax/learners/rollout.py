@@ -132,18 +132,31 @@ def local_key(static: Static, key: jax.Array) -> jax.Array:
     return jax.random.fold_in(key, jax.lax.axis_index(DATA_AXIS)) if sharded(static) else key
 
 
-def shards_sum(static: Static, x):
-    """A per-shard count or sum (episodes, returns) as the run's."""
-    return jax.lax.psum(x, DATA_AXIS) if sharded(static) else x
+def gather_shards(static: Static, tree):
+    """Every data shard's ``tree`` (leaves of 32-bit dtypes), each leaf stacked on a
+    leading ``[data_shards]`` axis (``[1]`` without shards), in one collective.
 
-
-def shards_mean(static: Static, x):
-    """A per-shard mean over equal parts (an update's loss) as the run's."""
-    return jax.lax.pmean(x, DATA_AXIS) if sharded(static) else x
-
-
-def shards_max(static: Static, x):
-    return jax.lax.pmax(x, DATA_AXIS) if sharded(static) else x
+    One, not one per leaf: XLA CPU runs a program's independent collectives at once,
+    each blocking a thread of the intra-op pool until every shard has joined it, and
+    they share one rendezvous id. A chunk's end had three (a psum of the counts, of
+    the sums, a pmax); on 2 cores, with both pool threads held by one shard's, the
+    other shard's never ran: CI, 2026-12-17, a 40 s rendezvous timeout aborted the
+    process. So the leaves travel bitcast (exact) in one vector, all-gathered once.
+    """
+    leaves, treedef = jax.tree.flatten(tree)
+    if not sharded(static):
+        return jax.tree.unflatten(treedef, [x[None] for x in leaves])
+    bad = [x.dtype for x in leaves if x.dtype.itemsize != 4]
+    if bad:
+        raise TypeError(f"gather_shards packs 32-bit leaves; got {bad}")
+    flat = jnp.concatenate([jax.lax.bitcast_convert_type(x, jnp.uint32).reshape(-1) for x in leaves])
+    every = jax.lax.all_gather(flat, DATA_AXIS)  # [data_shards, total size]
+    out, start = [], 0
+    for x in leaves:
+        part = every[:, start : start + x.size].reshape(every.shape[0], *x.shape)
+        out.append(jax.lax.bitcast_convert_type(part, x.dtype))
+        start += x.size
+    return jax.tree.unflatten(treedef, out)
 
 
 # ---------------------------------------------------------------------------

@@ -59,14 +59,12 @@ from lfjax.learners.rollout import (
     env_step,
     epsilon_greedy,
     evaluate,
+    gather_shards,
     linear_epsilon,
     local_key,
     lr_scale,
     make_static,
     policy_heads,
-    shards_max,
-    shards_mean,
-    shards_sum,
     sum_steps,
 )
 
@@ -293,13 +291,14 @@ def chunk(
     ts, b = jax.lax.scan(block, ts, block_t0)  # BlockStats [blocks_per_chunk, ...]
     # data shards: the counts and sums of every shard's envs, the mean of the shards'
     # losses (each a mean over its part of the batch); once per chunk, not per update
-    b = b._replace(
-        episodes=shards_sum(static, b.episodes),
-        return_sum=shards_sum(static, b.return_sum),
-        length_sum=shards_sum(static, b.length_sum),
-        h_norm=shards_max(static, b.h_norm),
-        loss_sum=shards_mean(static, b.loss_sum),
-        q_sum=shards_mean(static, b.q_sum),
+    g = gather_shards(static, b)
+    b = BlockStats(
+        return_sum=g.return_sum.sum(0),
+        episodes=g.episodes.sum(0),
+        length_sum=g.length_sum.sum(0),
+        h_norm=g.h_norm.max(0),
+        loss_sum=g.loss_sum.mean(0),
+        q_sum=g.q_sum.mean(0),
     )
     n_ep_total = jnp.sum(b.episodes)
     n_upd_total = shape.blocks_per_chunk * shape.updates_per_block
