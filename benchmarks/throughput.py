@@ -300,6 +300,10 @@ print(json.dumps(bench_train(cfg, chunks=3)))
 """
 
 
+# --quick's whole-training size (a baseline commit's row gets the same overrides)
+QUICK_TRAIN = dict(total_steps=4000, learning_starts=1000, log_interval=1000, layers=(16, 16))
+
+
 def baseline_train(commit: str, env: str, tiny: dict) -> dict:
     """LF's training row (its own cpu preset) at an earlier commit, from a temporary
     git worktree, in a subprocess: the same sitting as today's row beside it."""
@@ -468,7 +472,7 @@ def main(argv=None):
     print(res["vmap_vs_loop"], flush=True)
 
     # 4. whole training throughput, and the env alone
-    tiny = dict(total_steps=4000, learning_starts=1000, log_interval=1000, layers=(16, 16)) if q else {}
+    tiny = QUICK_TRAIN if q else {}
     res["train"] = []
     baselines = [c for c in (args.baseline or "").split(",") if c]
     for env in ("breakout",) if q else ("breakout", "seaquest"):

@@ -172,3 +172,17 @@ def test_data_shards_rows_render_from_a_recorded_result():
     assert lines[7] == "| breakout | lf | 1596 | 1937 | 1.21x |"
     assert lines[8] == "| breakout | dqn | 3192 | 3874 | 1.21x |"
     assert lines[-1] == "LF / DQN on breakout: 0.50x on 1 device, 0.50x on 2 shards."
+
+
+def test_commits_ab_runs_each_commit_the_baselines_way():
+    # HEAD twice over, from its own worktree each time: the plumbing, not a speed
+    res = subprocess.run(
+        [sys.executable, "-m", "benchmarks.commits_ab", "HEAD", "--rounds", "2", "--quick"],
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
+    assert res.returncode == 0, res.stderr[-2000:]
+    out = json.loads(res.stdout.strip().splitlines()[-1])
+    runs = out["commits"]["HEAD"]["runs"]
+    assert out["env"] == "breakout" and len(runs) == 2 and all(x > 0 for x in runs)
