@@ -489,11 +489,19 @@ def main(argv=None):
         def baseline(i, env=env, base=base):
             if i != 0:  # between the first and second rounds
                 return
-            for commit in baselines:
+            # today's commit too, the baseline's way (a fresh process): the long-lived
+            # process of this sitting ran today's row ~9% slower than a fresh one
+            # (2026-12-17: 0.91x in the sitting; python -m benchmarks.commits_ab
+            # e337a94,6068b19 --rounds 4 gave 1405 against 1394 env steps/s)
+            for commit in ("HEAD", *baselines) if baselines else ():
                 try:
-                    base.append(baseline_train(commit, env, tiny))
+                    row = baseline_train(commit, env, tiny)
                 except (RuntimeError, subprocess.CalledProcessError) as e:  # keep the sitting's other rows
                     print(f"baseline {commit}: {e}", flush=True)
+                    continue
+                if commit == "HEAD":
+                    row.update(layer_update=f"fused @ {row.pop('baseline')} (today, a fresh process)", fresh_head=True)
+                base.append(row)
 
         rows = bench_train_rounds(cfgs, rounds=2 if q else 3, between=baseline)
         res["train"] += rows[:1] + base + rows[1:]
@@ -779,7 +787,7 @@ def targets(res) -> list[dict]:
             f"{best[0]:.2f}x ({best[1].split('_')[1]})",
             best[0] >= 1.0,
         )
-    train = [r for r in res["train"] if not r.get("baseline")]
+    train = [r for r in res["train"] if not r.get("baseline") and not r.get("fresh_head")]
     for env in dict.fromkeys(r["env"] for r in train):
         rows = {(r["agent"], r["layer_update"]): r["env_steps_per_s"] for r in train if r["env"] == env}
         lf_best = max((v, lu) for (a, lu), v in rows.items() if a == "lf")
@@ -794,11 +802,14 @@ def targets(res) -> list[dict]:
         # the first baseline commit is the target's; later ones are only shown in the table
         base = [r for r in res["train"] if r.get("baseline") and r["env"] == env][:1]
         if base:
-            now = rows[("lf", "fused")]
+            # like with like: today's commit in a fresh process where the sitting has it
+            head = [r for r in res["train"] if r.get("fresh_head") and r["env"] == env]
+            now = head[0]["env_steps_per_s"] if head else rows[("lf", "fused")]
+            how = ", both in a fresh process" if head else ""
             add(
                 "baseline",
                 f"LF training >= 2x commit {base[0]['baseline']}, cpu preset, {env}",
-                f"{now / base[0]['env_steps_per_s']:.2f}x ({now:.0f} against {base[0]['env_steps_per_s']:.0f})",
+                f"{now / base[0]['env_steps_per_s']:.2f}x ({now:.0f} against {base[0]['env_steps_per_s']:.0f}{how})",
                 now >= 2 * base[0]["env_steps_per_s"],
             )
     for r in res.get("anchors", []):

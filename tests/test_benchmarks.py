@@ -57,6 +57,8 @@ def test_targets_are_judged_from_the_figures():
             train("breakout", "lf", "fused @ abc1234 (baseline)", 1000.0, baseline="abc1234"),
             train("breakout", "dqn", "-", 2000.0),
             train("seaquest", "lf", "fused", 900.0),
+            train("seaquest", "lf", "fused @ def5678 (today, a fresh process)", 1500.0, fresh_head=True),
+            train("seaquest", "lf", "fused @ abc1234 (baseline)", 800.0, baseline="abc1234"),
             train("seaquest", "dqn", "-", 1000.0),
         ],
         anchors=[
@@ -82,6 +84,9 @@ def test_targets_are_judged_from_the_figures():
     assert got["LF training >= 1.0x DQN, cpu preset, breakout"] == ("1.05x (fused)", True)
     assert got["LF training >= 1.0x DQN, cpu preset, seaquest"] == ("0.90x (fused)", False)
     assert got["LF training >= 2x commit abc1234, cpu preset, breakout"] == ("2.10x (2100 against 1000)", True)
+    # where the sitting timed today's commit the baseline's way, that row is the one compared
+    fresh = ("1.88x (1500 against 800, both in a fresh process)", False)
+    assert got["LF training >= 2x commit abc1234, cpu preset, seaquest"] == fresh
     assert got["ad reference settings at batch 32 >= 4x the anchor"][1] is True
     assert got["dqn_minatar paper settings, torch 2 threads >= 4x the anchor"][1] is False
     md = "\n".join(render_targets(res))
