@@ -1,7 +1,10 @@
-"""``python -m lfjax.evaluate out=DIR [episodes=N] [epsilon=0.05] [seed=K] [video=true]``.
+"""``python -m lfjax.evaluate out=DIR [episodes=N] [epsilon=0.05] [seed=K] [video=true] [env=NAME]``.
 
 Evaluates a saved run under its own protocol: mean return per seed and per
 head (the acting policy, each cell alone, the mean of cells 0..i).
+``env=NAME`` plays the saved policy on another env of the same observation size
+and action count instead of its own: a gymnax-trained MinAtar policy on the
+original game, ``env=gymnasium:MinAtar/Breakout-v1``, or the reverse.
 ``video=true`` also writes ``DIR/episode.gif``: one episode of seed 0's
 acting policy, rendered from the observation channels.
 """
@@ -14,8 +17,8 @@ import sys
 from lfjax.config import ConfigError, parse_args
 from lfjax.env_names import is_gymnasium
 
-USAGE = "usage: python -m lfjax.evaluate out=DIR [episodes=N] [epsilon=X] [seed=K] [video=true]"
-ARGS = {"out": str, "episodes": int, "epsilon": float, "seed": int, "video": bool}
+USAGE = "usage: python -m lfjax.evaluate out=DIR [episodes=N] [epsilon=X] [seed=K] [video=true] [env=NAME]"
+ARGS = {"out": str, "episodes": int, "epsilon": float, "seed": int, "video": bool, "env": str}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -40,6 +43,8 @@ def main(argv: list[str] | None = None) -> int:
         from lfjax.learners.trainer import make_trainer
 
         cfg, _, params = load_params(args["out"])
+        if "env" in args:
+            cfg = played_on(cfg, args["env"])
         if args.get("video", False) and is_gymnasium(cfg.env):
             raise ConfigError(
                 f"video=true renders gymnax envs only; env={cfg.env} renders through Gymnasium's render_mode"
@@ -63,6 +68,25 @@ def main(argv: list[str] | None = None) -> int:
         path = write_gif(args["out"], trainer, jax.tree.map(lambda x: x[0], params), epsilon, seed)
         print(f"wrote {path}")
     return 0
+
+
+def played_on(cfg, name: str):
+    """The run's config with its policy played on env ``name``: its parameters read
+    ``obs_dim`` entries and score ``num_actions`` actions, so ``name`` must have the
+    same (the sticky actions and episode cap stay the run's). One data shard: an
+    evaluation plays every episode on each shard anyway."""
+    import dataclasses
+
+    from lfjax.envs import make_env
+
+    have = make_env(cfg.env, cfg.sticky_prob, cfg.max_episode_steps)
+    new = make_env(name, cfg.sticky_prob, cfg.max_episode_steps)
+    if (new.obs_dim, new.num_actions) != (have.obs_dim, have.num_actions):
+        raise ConfigError(
+            f"env={name}: {new.obs_dim} observation entries and {new.num_actions} actions; "
+            f"the run's policy (env={cfg.env}) reads {have.obs_dim} and scores {have.num_actions}"
+        )
+    return dataclasses.replace(cfg, env=name, data_shards=1)
 
 
 PALETTE = [

@@ -221,9 +221,28 @@ def test_evaluate_cli(smoke_run):
     assert res.returncode == 2 and res.stderr.startswith("error: ") and "Traceback" not in res.stderr
 
 
+def test_evaluate_plays_the_saved_policy_on_another_env(smoke_run, capsys):
+    from lfjax import evaluate
+
+    out, _ = smoke_run
+    # Asterix: the same 400 observation entries, but 5 actions against Breakout's 3
+    assert evaluate.main([f"out={out}", "env=asterix"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == (
+        "error: env=asterix: 400 observation entries and 5 actions; "
+        "the run's policy (env=breakout) reads 400 and scores 3"
+    )
+    pytest.importorskip("minatar", reason="minatar is not installed: pip install -e '.[gymnasium]'")
+    # the original numpy game (on the host) in place of gymnax's: same episodes asked, per seed and head
+    assert evaluate.main([f"out={out}", "env=gymnasium:MinAtar/Breakout-v1", "episodes=2"]) == 0
+    result = json.loads(next(ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("{")))
+    assert result["episodes"] == 2 and set(result["return_per_head"]) == {"act", "cell0", "cell1", "mean0-1"}
+    assert len(result["return_per_head"]["act"]) == 2
+
+
 EVAL_BAD = [
     (["episodes=lots"], "episodes='lots': expected an integer"),
-    (["episode=3"], "unknown key 'episode' (did you mean episodes?); accepted keys: episodes, epsilon, out, seed"),
+    (["episode=3"], "unknown key 'episode' (did you mean episodes?); accepted keys: env, episodes, epsilon, out, seed"),
     (["video=maybe"], "video='maybe': expected a boolean"),
     (["epsilon=2"], "epsilon=2.0: must be in [0, 1]"),
     (["episodes=0"], "episodes=0: must be >= 1"),
@@ -263,4 +282,4 @@ def test_evaluate_errors_read_like_train(tmp_path):
         == tr.split("; accepted keys: ")[0]
         == ("error: unknown key 'sed' (did you mean seed?)")
     )
-    assert ev.endswith("; accepted keys: episodes, epsilon, out, seed, video")
+    assert ev.endswith("; accepted keys: env, episodes, epsilon, out, seed, video")
