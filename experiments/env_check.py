@@ -25,8 +25,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from experiments.aggregate import mean_se
 from experiments.definitions import MINATAR_GAMES
 from lfjax import envs
+from lfjax.config import parse_args
 from lfjax.env_names import SHORT_NAMES
 from lfjax.errors import ConfigError
 
@@ -83,8 +85,8 @@ def play_random(name: str, num_envs: int, steps: int, key: jax.Array) -> dict:
 
 
 def summarise(x: np.ndarray) -> dict:
-    n = len(x)
-    return dict(n=n, mean=float(np.mean(x)), se=float(np.std(x, ddof=1) / np.sqrt(n)) if n > 1 else float("nan"))
+    mean, se = mean_se(x)
+    return dict(n=len(x), mean=mean, se=se)
 
 
 def gap_se(a: dict, b: dict) -> float:
@@ -105,6 +107,8 @@ def compare(game: str, num_envs: int, steps: int, seed: int) -> dict:
     row = dict(game=game, envs=num_envs, steps=steps, seed=seed)
     for label, name, k in (("gymnax", game, k_jax), ("numpy", numpy_minatar_id(game), k_np)):
         played = play_random(name, num_envs, steps, k)
+        if len(played["lengths"]) == 0:
+            raise ConfigError(f"steps={steps}: no {game} episode ended on {label} in {steps} steps; give more steps")
         row[label] = dict(return_=summarise(played["returns"]), length=summarise(played["lengths"]))
     for what in ("return_", "length"):
         a, b = row["gymnax"][what], row["numpy"][what]
@@ -129,15 +133,9 @@ def table(rows: list[dict]) -> str:
 
 
 def parse(argv: list[str]) -> dict:
+    """The command's ``key=value`` arguments over the defaults, parsed as lfjax's commands parse theirs."""
     opts = {"games": ",".join(MINATAR_GAMES), "envs": 16, "steps": 4000, "seed": 0}
-    for arg in argv:
-        key, sep, value = arg.partition("=")
-        if not sep or key not in KEYS:
-            raise ConfigError(f"{arg!r}: expected key=value with key one of {', '.join(KEYS)}")
-        try:
-            opts[key] = KEYS[key](value)
-        except ValueError:
-            raise ConfigError(f"{key}={value!r}: expected an integer") from None
+    opts.update(parse_args(argv, KEYS, "games=asterix envs=16 steps=4000"))
     games = opts["games"].split(",")
     bad = [g for g in games if g not in MINATAR_GAMES]
     if bad:
@@ -162,4 +160,5 @@ if __name__ == "__main__":
     try:
         main()
     except ConfigError as e:
-        raise SystemExit(f"env_check: {e}") from None
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)

@@ -11,6 +11,7 @@ acting policy, rendered from the observation channels.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
 
@@ -34,8 +35,6 @@ def main(argv: list[str] | None = None) -> int:
             raise ConfigError(f"episodes={args['episodes']}: must be >= 1")
         if not 0.0 <= args.get("epsilon", 0.0) <= 1.0:
             raise ConfigError(f"epsilon={args['epsilon']}: must be in [0, 1]")
-        import dataclasses
-
         import jax
         import numpy as np
 
@@ -75,8 +74,6 @@ def played_on(cfg, name: str):
     ``obs_dim`` entries and score ``num_actions`` actions, so ``name`` must have the
     same (the sticky actions and episode cap stay the run's). One data shard: an
     evaluation plays every episode on each shard anyway."""
-    import dataclasses
-
     from lfjax.envs import make_env
 
     have = make_env(cfg.env, cfg.sticky_prob, cfg.max_episode_steps)

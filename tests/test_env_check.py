@@ -53,7 +53,8 @@ def test_compares_both_backends_and_writes_its_rows(tmp_path):
         (["games=pong"], "pong not a MinAtar game"),
         (["envs=0"], "envs=0: must be >= 1"),
         (["steps=x"], "steps='x': expected an integer"),
-        (["episodes=3"], "key one of games, envs, steps, seed"),
+        (["episodes=3"], "unknown key 'episodes'.*; accepted keys: envs, games, seed, steps"),
+        (["games"], "argument 'games' is not key=value"),
     ],
 )
 def test_bad_arguments_name_themselves(argv, message):

@@ -136,12 +136,13 @@ def gather_shards(static: Static, tree):
     """Every data shard's ``tree`` (leaves of 32-bit dtypes), each leaf stacked on a
     leading ``[data_shards]`` axis (``[1]`` without shards), in one collective.
 
-    One, not one per leaf: XLA CPU runs a program's independent collectives at once,
-    each blocking a thread of the intra-op pool until every shard has joined it, and
-    they share one rendezvous id. A chunk's end had three (a psum of the counts, of
-    the sums, a pmax); on 2 cores, with both pool threads held by one shard's, the
-    other shard's never ran: CI, 2026-12-17, a 40 s rendezvous timeout aborted the
-    process. So the leaves travel bitcast (exact) in one vector, all-gathered once.
+    One, not one per leaf: XLA CPU may run a computation's independent collectives at
+    once, each blocking a thread of the intra-op pool until every shard has joined
+    it, and they share one rendezvous id. A chunk's end had three (a psum of the
+    counts, of the sums, a pmax), and CI (2026-12-17, 2 cores) aborted a 2-shard run
+    on a 40 s rendezvous timeout with one shard absent: read as one shard's
+    collectives holding both pool threads (not reproduced here). So the leaves
+    travel bitcast (exact) in one vector, all-gathered once.
     """
     leaves, treedef = jax.tree.flatten(tree)
     if not sharded(static):
