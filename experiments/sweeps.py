@@ -133,6 +133,9 @@ SWEEPS = {
             # epsilon annealed over 500k env steps: the schedule the paper's 5M-step curves had at
             # 1M (10% of 5M), where ours reaches its floor at 120k
             "ad-cpu-eps500k": dict(agent="ad", eps_fraction=0.5),
+            # the matrix's asterix-ad (the cpu preset today: epsilon over half the run, 5.8 at 1M) at
+            # the AD reference's widths: the one setting of the reference's network not yet moved
+            "ad-cpu-eps500k-wide": dict(agent="ad", eps_fraction=0.5, layers=(128, 96, 96)),
         },
         curve_at=(100_000, 200_000, 300_000, 400_000, 500_000, 600_000, 1_000_000),
     ),
