@@ -12,9 +12,24 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from lfjax.env_names import is_gymnasium
+from lfjax.env_names import is_gymnasium, numpy_minatar_id
 
 MINATAR_GAMES = ("breakout", "asterix", "freeway", "space_invaders", "seaquest")
+# ``<game>_numpy``: the game on the original numpy MinAtar (``gymnasium:MinAtar/<Game>-v1``,
+# stepped on the host), a label that names a run directory where the id cannot
+NUMPY_SUFFIX = "_numpy"
+
+
+def base_game(game: str) -> str:
+    """The task a game label plays, as the paper's tables name it (``breakout_numpy``: ``breakout``)."""
+    return game.removesuffix(NUMPY_SUFFIX)
+
+
+def game_env(game: str) -> str:
+    """The ``env=`` of a game label."""
+    return numpy_minatar_id(base_game(game)) if game.endswith(NUMPY_SUFFIX) else game
+
+
 CLASSIC_GAMES = ("cartpole", "acrobot", "mountain_car", "lunar_lander")
 # the classic tasks gymnax steps; LunarLander (Box2D) is stepped on the host (lfjax.host_env)
 GYMNAX_CLASSIC = tuple(g for g in CLASSIC_GAMES if not is_gymnasium(g))
@@ -61,6 +76,7 @@ class Budget:
     pqn_steps: tuple[int, int] = (10_000_000, 500_000)
 
     def steps_for(self, game: str, learner: str = "replay") -> int:
+        game = base_game(game)
         if learner == "pqn":
             return self.pqn_steps[1] if game in CLASSIC_GAMES else self.pqn_steps[0]
         own = dict(self.per_game_steps)
@@ -167,6 +183,14 @@ EXPERIMENTS = {
         "The replay-free learner on classic control (PQN's CartPole settings: 32 envs x 64 steps, 500k steps)"
         " x {lf, ad, the matched MLP}; the paper's columns are its replay curves at 1M steps",
     ),
+    "numpy-minatar": Experiment(
+        "numpy-minatar",
+        ("breakout", "breakout" + NUMPY_SUFFIX),
+        ("lf",),
+        "LF at the cpu preset on gymnax's Breakout and on the original numpy MinAtar's"
+        " (`gymnasium:MinAtar/Breakout-v1`, stepped on the host), the same seeds and steps: does lfjax's"
+        " gymnax game train as the original does, and what does the host env cost",
+    ),
     "context": Experiment(
         "context",
         ("asterix", "breakout"),
@@ -218,7 +242,7 @@ def run_overrides(spec: RunSpec) -> dict:
     single = over.pop("single_cell", False)
     steps = b.steps_for(spec.game, variant_learner(spec.variant))
     num_seeds = spec.seeds or b.num_seeds
-    over.update(env=spec.game, preset=b.preset, total_steps=steps, num_seeds=num_seeds, progress=False)
+    over.update(env=game_env(spec.game), preset=b.preset, total_steps=steps, num_seeds=num_seeds, progress=False)
     over.update(dict(b.extra))
     if over["agent"] == "dqn_minatar":  # its own net and one env: the tiny sizes do not apply
         for k in ("layers", "dqn_layers", "num_envs"):

@@ -29,7 +29,7 @@ from experiments.aggregate import mean_se
 from experiments.definitions import MINATAR_GAMES
 from lfjax import envs
 from lfjax.config import parse_args
-from lfjax.env_names import SHORT_NAMES
+from lfjax.env_names import numpy_minatar_id
 from lfjax.errors import ConfigError
 
 OUT = Path(__file__).parent / "results" / "env-check.json"
@@ -96,10 +96,6 @@ def gap_se(a: dict, b: dict) -> float:
     if se > 0:
         return diff / se
     return 0.0 if diff == 0 else float(np.copysign(np.inf, diff))
-
-
-def numpy_minatar_id(game: str) -> str:
-    return "gymnasium:MinAtar/" + SHORT_NAMES[game].removesuffix("-MinAtar") + "-v1"
 
 
 def compare(game: str, num_envs: int, steps: int, seed: int) -> dict:

@@ -17,7 +17,7 @@ import numpy as np
 
 from experiments import paper
 from experiments.aggregate import aggregate, curve_mean_se, difference, learning_curves, mean_se
-from experiments.definitions import BUDGETS, EXPERIMENTS, MINATAR_GAMES, RunSpec, runs_of
+from experiments.definitions import BUDGETS, EXPERIMENTS, MINATAR_GAMES, NUMPY_SUFFIX, RunSpec, base_game, runs_of
 
 DEFAULT_ROOT = Path(__file__).resolve().parent / "results"
 PROTOCOL = (
@@ -114,7 +114,8 @@ LABELS = {
 
 
 def _title(game: str) -> str:
-    return LABELS.get(game, game.capitalize())
+    base = base_game(game)
+    return LABELS.get(base, base.capitalize()) + (" (numpy MinAtar)" if base != game else "")
 
 
 def _save(fig, path: Path, title: str) -> bool:
@@ -154,8 +155,8 @@ def plot_curves(runs: dict, games, variants, path: Path, title: str, learner: st
                 a = aggregate(rec.summary["final_return"])
                 ax.errorbar([steps[-1]], [a.mean], yerr=[0 if np.isnan(a.se) else a.se], fmt="o", color=colors[v], ms=4)
         at = max((int(r.config["total_steps"]) for r in (runs.get((g, v)) for v in variants) if r), default=0)
-        ref_at = paper.reference_steps(g, at, learner)
-        ref = paper.reference(g, ref_at)
+        ref_at = paper.reference_steps(base_game(g), at, learner)
+        ref = paper.reference(base_game(g), ref_at)
         if ref is not None:
             for val, mk, lab in ((ref.ad, "*", "paper AD"), (ref.dqn, "x", "paper DQN")):
                 if val is not None:
@@ -261,7 +262,7 @@ def experiment_section(root: Path, name: str, budget: str, figures: list[str]) -
     seeds = max(b.num_seeds, exp.min_seeds)
     lines = [f"## {name}, budget `{budget}`", "", exp.description + ".", ""]
     lines += [f"![{name} {budget}]({f})" for f in figures] + ([""] if figures else [])
-    is_minatar = all(g in MINATAR_GAMES for g in exp.games)
+    is_minatar = all(base_game(g) in MINATAR_GAMES for g in exp.games)
     pqn = exp.learner == "pqn"
     papers = ["paper AD", "paper DQN"] + (["MinAtar DQN"] if is_minatar else [])
     if pqn:  # set beside the paper's full budget (replay), and gymnax's PPO at 10M
@@ -269,11 +270,11 @@ def experiment_section(root: Path, name: str, budget: str, figures: list[str]) -
     head = ["game", "steps"] + list(exp.variants) + papers
     lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for g in exp.games:
-        steps = b.steps_for(g, exp.learner)
-        ref = paper.reference_for(g, steps, exp.learner)
+        steps, task = b.steps_for(g, exp.learner), base_game(g)
+        ref = paper.reference_for(task, steps, exp.learner)
         row = [_title(g), f"{steps // 1000:,}k"] + [_cell(runs[(g, v)]) for v in exp.variants]
         vals = (ref.ad, ref.dqn) + ((ref.minatar_dqn,) if is_minatar else ()) if ref else (None,) * 3
-        vals = vals[: 3 if is_minatar else 2] + ((paper.GYMNAX_PPO_10M.get(g),) if pqn and is_minatar else ())
+        vals = vals[: 3 if is_minatar else 2] + ((paper.GYMNAX_PPO_10M.get(task),) if pqn and is_minatar else ())
         row += [f"~{x:g}" if x is not None else "-" for x in vals]
         lines.append("| " + " | ".join(row) + " |")
     lines += [
@@ -294,7 +295,8 @@ def experiment_section(root: Path, name: str, budget: str, figures: list[str]) -
         s = rec.summary
         tr = train_return(rec)
         a, t = aggregate(s["final_return"]), aggregate(tr)
-        goal = paper.target(g, int(s["total_steps"]), rec.config["agent"], rec.config.get("learner", "replay"))
+        learner = rec.config.get("learner", "replay")
+        goal = paper.target(base_game(g), int(s["total_steps"]), rec.config["agent"], learner)
         met = "-" if goal is None else f"{goal:g}: " + ("met" if t.mean >= goal else f"missed by {goal - t.mean:.1f}")
         greedy = _fmt(float(np.mean(s["greedy_return"]))) if s.get("greedy_return") else "-"
         lines.append(
@@ -435,6 +437,64 @@ def context_section(runs: dict, games) -> list[str]:
     return lines + [""]
 
 
+# python -m benchmarks.host_env's results: the host env's speed, measured in one sitting
+HOST_ENV_RESULTS = Path(__file__).resolve().parent.parent / "benchmarks" / "results"
+
+
+def latest_host_env(results: Path = HOST_ENV_RESULTS) -> dict | None:
+    """The newest ``*-host-env.json`` of :mod:`benchmarks.host_env` (its name starts with
+    the date; a ``--quick`` one times nothing and is passed over), or None."""
+    found = sorted(p for p in results.glob("*-host-env.json") if not p.name.endswith("-quick-host-env.json"))
+    return json.loads(found[-1].read_text()) | {"file": found[-1].name} if found else None
+
+
+def numpy_section(runs: dict, games, variant: str = "lf", speed: dict | None = None) -> list[str]:
+    """gymnax's game against the original numpy MinAtar's, run for run: the difference of
+    mean training returns (numpy minus gymnax) with its 95% bootstrap interval over seeds,
+    and the speed of the two from one sitting of ``benchmarks.host_env`` (the runs' own
+    walls come from different sittings and loads, so they are not set side by side)."""
+    lines = [
+        "gymnax against the original (the same agent, preset, seeds and steps): difference of mean training "
+        "returns, numpy minus gymnax, with a 95% percentile-bootstrap interval over seeds; the two are alike at "
+        "this budget where the interval holds 0.",
+        "",
+        "| game | gymnax: train / eval | numpy: train / eval | difference [95% CI] | alike? |",
+        "|---|---|---|---|---|",
+    ]
+    waiting = []
+    for g in (g for g in games if not g.endswith(NUMPY_SUFFIX)):
+        jx, nx = runs.get((g, variant)), runs.get((g + NUMPY_SUFFIX, variant))
+        if not (jx and jx.done and nx and nx.done):
+            waiting.append(f"{g} ({variant})")
+            continue
+        d = difference(train_return(nx), train_return(jx))
+        alike = "yes" if d.lo <= 0 <= d.hi else ("numpy higher" if d.lo > 0 else "gymnax higher")
+        lines.append(
+            f"| {_title(g)} | {_cell(jx)} | {_cell(nx)} | {_fmt(d.diff)} [{_fmt(d.lo)}, {_fmt(d.hi)}] | {alike} |"
+        )
+    if waiting:
+        lines += ["", "Waiting for runs: " + "; ".join(waiting) + "."]
+    lines.append("")
+    if speed is None:
+        lines.append("Speed: not measured yet (`python -m benchmarks.host_env`, alone on the machine).")
+    else:
+        lines += [
+            f"Speed, one sitting (`python -m benchmarks.host_env`, `benchmarks/results/{speed['file']}`, "
+            f"{speed['meta']['date']}; env steps/s of all seeds, training the median of alternating rounds):",
+            "",
+            "| env | training | acting alone (no updates) | the env alone (random actions) |",
+            "|---|---|---|---|",
+        ]
+        for r in speed["rows"]:
+            lines.append(
+                f"| `{r['env']}` | {r['train_env_steps_per_s']:,.0f} | {r['acting_env_steps_per_s']:,.0f} "
+                f"| {r['env_alone_env_steps_per_s']:,.0f} |"
+            )
+        for what, key in (("training", "train"), ("acting", "acting"), ("the env alone", "env_alone")):
+            lines.append(f"- numpy over gymnax, {what}: {speed['ratios'][key]:.2f}x")
+    return lines + [""]
+
+
 def write_report(root: Path = DEFAULT_ROOT, md_path: Path | None = None) -> Path:
     root = Path(root)
     if md_path is None:
@@ -472,6 +532,8 @@ def write_report(root: Path = DEFAULT_ROOT, md_path: Path | None = None) -> Path
                 body += claims_section(runs, exp.games)
             if name == "context":
                 body += context_section(runs, exp.games)
+            if name == "numpy-minatar":
+                body += numpy_section(runs, exp.games, speed=latest_host_env())
     if len(body) == 6:  # the header only: no experiment has a run yet
         body += [
             "No experiment has run on this protocol yet (`python -m experiments.run NAME budget=cpu`). The runs of the",

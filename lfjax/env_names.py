@@ -50,6 +50,16 @@ def resolve_env_name(name: str) -> str:
     )
 
 
+def numpy_minatar_id(game: str) -> str:
+    """The original numpy MinAtar's Gymnasium id of a gymnax MinAtar short name
+    (``breakout`` -> ``gymnasium:MinAtar/Breakout-v1``; the ``[gymnasium]`` extra)."""
+    gid = SHORT_NAMES.get(game, "")
+    if not gid.endswith("-MinAtar"):
+        minatar = [k for k, v in SHORT_NAMES.items() if v.endswith("-MinAtar")]
+        raise ConfigError(f"{game!r} is not a MinAtar game; accepted: {', '.join(minatar)}")
+    return GYMNASIUM_PREFIX + "MinAtar/" + gid.removesuffix("-MinAtar") + "-v1"
+
+
 def env_family(name: str) -> str:
     """``minatar`` or ``classic``: which family's preset a run gets (``gymnasium:MinAtar/...``: minatar)."""
     gid = resolve_env_name(name)

@@ -191,3 +191,23 @@ def test_commits_ab_runs_each_commit_the_baselines_way():
     out = json.loads(res.stdout.strip().splitlines()[-1])
     runs = out["commits"]["HEAD"]["runs"]
     assert out["env"] == "breakout" and len(runs) == 2 and all(x > 0 for x in runs)
+
+
+def test_host_env_times_the_experiments_run_on_both_envs():
+    """The configs benchmarks.host_env times: the numpy-minatar experiment's, on each env,
+    alike in everything else; acting rows time warm-up chunks only; ratios are numpy's
+    over gymnax's (the timing loop is throughput's, test_throughput_quick)."""
+    from benchmarks import host_env
+
+    jx, nx = host_env.configs("breakout", seeds=3, quick=False)
+    assert (jx.env, nx.env) == ("breakout", "gymnasium:MinAtar/Breakout-v1")
+    jd, nd = jx.to_dict(), nx.to_dict()
+    assert jd.pop("env") != nd.pop("env") and jd == nd
+    assert (jx.num_seeds, jx.preset, jx.agent, jx.layers) == (3, "cpu", "lf", (128, 64, 64))
+    act = host_env.acting_config(jx)
+    assert act.learning_starts >= 3 * act.log_interval
+    rows = [
+        dict(train_env_steps_per_s=100.0, acting_env_steps_per_s=1000.0, env_alone_env_steps_per_s=1e4),
+        dict(train_env_steps_per_s=50.0, acting_env_steps_per_s=100.0, env_alone_env_steps_per_s=1e2),
+    ]
+    assert host_env.ratios(rows) == dict(train=0.5, acting=0.1, env_alone=0.01)

@@ -35,3 +35,11 @@ def test_minatar_protocol_defaults_and_switches():
 def test_unknown_env_names_the_choices():
     with pytest.raises(ConfigError, match="choose one of: breakout"):
         envs.resolve_env_name("pong")
+
+
+def test_a_gymnax_minatar_name_gives_the_original_games_id():
+    from lfjax.env_names import numpy_minatar_id
+
+    assert numpy_minatar_id("space_invaders") == "gymnasium:MinAtar/SpaceInvaders-v1"
+    with pytest.raises(ConfigError, match="'cartpole' is not a MinAtar game; accepted: breakout, asterix"):
+        numpy_minatar_id("cartpole")

@@ -414,3 +414,69 @@ def test_the_command_shards_each_runs_seeds_over_split_cpu_devices(tmp_path):
     assert res.returncode == 0, res.stderr[-2000:]
     cfg = json.loads((tmp_path / "runs" / "tiny" / "cartpole-dqn" / "config.json").read_text())
     assert (cfg["num_seeds"], cfg["devices"]) == (2, 2)
+
+
+def test_the_numpy_minatar_runs_differ_from_gymnaxs_only_in_the_env():
+    from experiments.definitions import BUDGETS, base_game, game_env
+
+    assert base_game("breakout_numpy") == "breakout" and game_env("breakout") == "breakout"
+    assert game_env("breakout_numpy") == "gymnasium:MinAtar/Breakout-v1"
+    specs = {s.game: s for s in runs_of("numpy-minatar", "cpu")}
+    assert set(specs) == {"breakout", "breakout_numpy"}
+    # gymnax's run is the minatar experiment's (one run directory, trained once)
+    assert specs["breakout"].name == "breakout-lf" and specs["breakout_numpy"].name == "breakout_numpy-lf"
+    jx, nx = (run_overrides(specs[g]) for g in ("breakout", "breakout_numpy"))
+    assert nx.pop("env") == "gymnasium:MinAtar/Breakout-v1" and jx.pop("env") == "breakout"
+    assert nx == jx
+    assert BUDGETS["cpu"].steps_for("breakout_numpy") == BUDGETS["cpu"].steps_for("breakout") == 1_000_000
+    # the original's run is set beside the paper's Breakout
+    assert make_config(run_overrides(specs["breakout_numpy"])).num_envs == make_config(jx).num_envs
+
+
+def _numpy_rec(game, train, final):
+    r = report.RunRecord(f"{game}-lf", "cpu", game, "lf", dict(num_seeds=len(train), total_steps=1000))
+    r.summary = dict(train_return=train, final_return=final)
+    return r
+
+
+def test_the_numpy_section_judges_the_two_games_alike_or_not_and_gives_one_sittings_speed():
+    runs = {
+        ("breakout", "lf"): _numpy_rec("breakout", [20.0, 21.0, 22.0], [13.0, 14.0, 15.0]),
+        ("breakout_numpy", "lf"): _numpy_rec("breakout_numpy", [19.0, 21.0, 24.0], [12.0, 14.0, 16.0]),
+    }
+    speed = dict(
+        file="2026-12-17-vm-host-env.json",
+        meta=dict(date="2026-12-17T12:00:00"),
+        rows=[
+            dict(
+                env="breakout", train_env_steps_per_s=1000.0, acting_env_steps_per_s=5e4, env_alone_env_steps_per_s=1e6
+            ),
+            dict(
+                env="gymnasium:MinAtar/Breakout-v1",
+                train_env_steps_per_s=800.0,
+                acting_env_steps_per_s=5e3,
+                env_alone_env_steps_per_s=2e4,
+            ),
+        ],
+        ratios=dict(train=0.8, acting=0.1, env_alone=0.02),
+    )
+    md = "\n".join(report.numpy_section(runs, ["breakout", "breakout_numpy"], speed=speed))
+    assert "| Breakout | 21.0 ± 0.6 / 14.0 ± 0.6 | 21.3 ± 1.5 / 14.0 ± 1.2 | 0.3 [" in md and "| yes |" in md
+    assert "| `gymnasium:MinAtar/Breakout-v1` | 800 | 5,000 | 20,000 |" in md
+    assert "numpy over gymnax, training: 0.80x" in md and "2026-12-17-vm-host-env.json" in md
+    # a gap the seeds separate is said, with its sign
+    runs[("breakout_numpy", "lf")] = _numpy_rec("breakout_numpy", [5.0, 6.0, 7.0], [1.0, 2.0, 3.0])
+    md = "\n".join(report.numpy_section(runs, ["breakout", "breakout_numpy"]))
+    assert "| -15.0 [" in md and "| gymnax higher |" in md
+    assert "Speed: not measured yet" in md
+    del runs[("breakout_numpy", "lf")]
+    assert "Waiting for runs: breakout (lf)." in "\n".join(report.numpy_section(runs, ["breakout", "breakout_numpy"]))
+
+
+def test_the_report_reads_the_newest_host_env_sitting_and_passes_over_quick_ones(tmp_path):
+    assert report.latest_host_env(tmp_path) is None
+    for name, date in (("2026-12-16-vm-host-env.json", "a"), ("2026-12-17-vm-host-env.json", "b")):
+        (tmp_path / name).write_text(json.dumps(dict(meta=dict(date=date))))
+    (tmp_path / "2026-12-18-vm-quick-host-env.json").write_text(json.dumps(dict(meta=dict(date="quick"))))
+    got = report.latest_host_env(tmp_path)
+    assert got["meta"]["date"] == "b" and got["file"] == "2026-12-17-vm-host-env.json"
