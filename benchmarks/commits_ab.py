@@ -3,7 +3,7 @@
     python -m benchmarks.commits_ab HEAD,6068b19 [--env breakout] [--rounds 2] [--quick]
 
 The throughput sitting times today's row in its own long-lived process and an
-earlier commit's in a fresh one (:func:`benchmarks.throughput.baseline_train`);
+earlier commit's in a fresh one (:func:`benchmarks.timing.baseline_train`);
 this runs every commit the baseline's way (a temporary git worktree, a
 subprocess, its own cpu preset, the median of 3 train chunks), in rounds whose
 order alternates (forward, then reversed), so that a drift of the machine
@@ -18,7 +18,7 @@ import json
 
 import numpy as np
 
-from benchmarks.throughput import QUICK_TRAIN, baseline_train
+from benchmarks.timing import QUICK_TRAIN, baseline_train
 
 
 def main(argv=None) -> dict:

@@ -19,7 +19,7 @@ import json
 import jax
 import jax.numpy as jnp
 
-from benchmarks.throughput import fake_batch, timeit, updates_in_scan
+from benchmarks.timing import fake_batch, timeit, updates_in_scan
 from lfjax import envs
 from lfjax.agents import lf, make_agent
 from lfjax.agents.dqn import matched_widths

@@ -32,12 +32,11 @@ import sys
 from pathlib import Path
 
 from benchmarks.seed_devices import child_json
+from benchmarks.timing import timed_chunks
+from lfjax.config import make_config
 
 
 def measure(env: str, agent: str, shards: int, chunks: int, bound: bool = False) -> dict:
-    # imported here: the parent process only launches the children
-    from benchmarks.throughput import timed_chunks
-    from lfjax.config import make_config
 
     cfg = make_config(env=env, agent=agent, preset="cpu", num_seeds=1, data_shards=shards, progress=False)
     if bound:  # N seeds of 1/N of the run each, one per device, nothing shared

@@ -19,7 +19,7 @@ import time
 
 import jax
 
-from benchmarks.throughput import fake_batch, updates_in_scan
+from benchmarks.timing import fake_batch, updates_in_scan
 from lfjax import envs
 from lfjax.agents import dqn, make_agent
 from lfjax.config import make_config

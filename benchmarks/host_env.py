@@ -23,7 +23,7 @@ from pathlib import Path
 
 import jax
 
-from benchmarks.throughput import bench_acting, bench_env_alone, bench_train_rounds
+from benchmarks.timing import bench_acting, bench_env_alone, bench_train_rounds
 from experiments.definitions import RunSpec, run_overrides
 from lfjax.config import make_config
 from lfjax.env_names import numpy_minatar_id

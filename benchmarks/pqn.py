@@ -4,7 +4,7 @@
     python -m benchmarks.pqn --quick    # tiny sizes (the test suite's check)
 
 Rows, each the median env steps/s of train chunks timed in interleaved rounds
-(:func:`benchmarks.throughput.bench_train_rounds`): ``learner=pqn`` for lf,
+(:func:`benchmarks.timing.bench_train_rounds`): ``learner=pqn`` for lf,
 ad and the matched MLP (dqn) at PQN's settings, the same with **one** update
 per rollout (so: the acting, the rollout's targets and almost no updates,
 the speed "without the updates"), and the replay learner's cpu preset for lf
@@ -23,7 +23,7 @@ from pathlib import Path
 
 import jax
 
-from benchmarks.throughput import bench_train_rounds
+from benchmarks.timing import bench_train_rounds
 from lfjax.config import make_config
 
 # PQN's settings, one update per rollout: what the learner costs without its updates

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import jax
 
-from benchmarks.throughput import fake_batch, updates_in_scan
+from benchmarks.timing import fake_batch, updates_in_scan
 from lfjax import envs
 from lfjax.agents import make_agent
 from lfjax.config import make_config

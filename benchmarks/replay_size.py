@@ -5,7 +5,7 @@
 A tiny LF net on Breakout (4 envs, an update every vectorised step), 1 and
 16 seeds vmapped, replay of 8,000 and of the cpu preset's 200,000
 transitions: env steps/s of one train chunk after warm-up and compile
-(``benchmarks.throughput.bench_train``). See benchmarks/NOTES.md for why the
+(``benchmarks.timing.bench_train``). See benchmarks/NOTES.md for why the
 size matters (XLA CPU copies the small replay leaves every block).
 """
 
@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import json
 
-from benchmarks.throughput import TINY_RUN, bench_train
+from benchmarks.timing import TINY_RUN, bench_train
 from lfjax.config import make_config
 
 

@@ -22,11 +22,11 @@ import os
 import subprocess
 import sys
 
+from benchmarks.timing import timed_chunks
+from lfjax.config import make_config
+
 
 def measure(env: str, agent: str, seeds: int, devices: int, chunks: int) -> dict:
-    # imported here: the parent process only launches one child per device count
-    from benchmarks.throughput import timed_chunks
-    from lfjax.config import make_config
 
     cfg = make_config(env=env, agent=agent, preset="cpu", num_seeds=seeds, devices=devices, progress=False)
     return dict(devices=devices, **timed_chunks(cfg, chunks))

@@ -18,11 +18,13 @@ import os
 import subprocess
 import sys
 
+from benchmarks.timing import timed_chunks
+from lfjax.config import make_config
+
 FORCED = 4
 
 
 def config(quick: bool, devices: int):
-    from lfjax.config import make_config
 
     return make_config(
         agent="lf",
@@ -43,8 +45,6 @@ def config(quick: bool, devices: int):
 
 
 def measure(quick: bool, devices: int, chunks: int) -> dict:
-    # imported here: the parent process only launches the forced-device child
-    from benchmarks.throughput import timed_chunks
 
     cfg = config(quick, devices)
     return dict(

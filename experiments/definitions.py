@@ -11,6 +11,7 @@ summary.json), with every seed of the run vmapped in one jit.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 from lfjax.env_names import is_gymnasium, numpy_minatar_id
 
@@ -214,6 +215,11 @@ class RunSpec:
     @property
     def name(self) -> str:
         return f"{self.game}-{self.variant}" + (f"-{self.seeds}seeds" if self.seeds else "")
+
+
+def run_dir(root: Path, spec: RunSpec) -> Path:
+    """Where a run lives in the store under ``root`` (shared by every experiment that has it)."""
+    return Path(root) / "runs" / spec.budget / spec.name
 
 
 def runs_of(experiment: str, budget: str, games=None, variants=None) -> list[RunSpec]:

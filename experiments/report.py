@@ -17,7 +17,16 @@ import numpy as np
 
 from experiments import paper
 from experiments.aggregate import aggregate, curve_mean_se, difference, learning_curves, mean_se
-from experiments.definitions import BUDGETS, EXPERIMENTS, MINATAR_GAMES, NUMPY_SUFFIX, RunSpec, base_game, runs_of
+from experiments.definitions import (
+    BUDGETS,
+    EXPERIMENTS,
+    MINATAR_GAMES,
+    NUMPY_SUFFIX,
+    RunSpec,
+    base_game,
+    run_dir,
+    runs_of,
+)
 
 DEFAULT_ROOT = Path(__file__).resolve().parent / "results"
 PROTOCOL = (
@@ -96,8 +105,6 @@ def load_run(path: Path, budget: str, game: str, variant: str) -> RunRecord | No
 
 
 def load_experiment(root: Path, name: str, budget: str) -> dict[tuple[str, str], RunRecord | None]:
-    from experiments.run import run_dir
-
     return {(s.game, s.variant): load_run(run_dir(root, s), budget, s.game, s.variant) for s in runs_of(name, budget)}
 
 

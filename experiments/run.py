@@ -17,7 +17,8 @@ import sys
 import time
 from pathlib import Path
 
-from experiments.definitions import BUDGETS, EXPERIMENTS, RunSpec, run_overrides, runs_of
+from experiments import report
+from experiments.definitions import BUDGETS, EXPERIMENTS, RunSpec, run_dir, run_overrides, runs_of
 
 DEFAULT_ROOT = Path(__file__).resolve().parent / "results"
 # what may differ between the saved config.json of a run and a re-run of it
@@ -30,10 +31,6 @@ _LAYOUT = ("layer_update", "devices")
 
 class ExperimentError(ValueError):
     """Bad arguments or a run directory that belongs to another config; one line."""
-
-
-def run_dir(root: Path, spec: RunSpec) -> Path:
-    return Path(root) / "runs" / spec.budget / spec.name
 
 
 def _comparable(d: dict) -> dict:
@@ -184,7 +181,6 @@ def parse_args(argv: list[str]) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from experiments import report
     from lfjax.config import ConfigError, make_config
 
     argv = sys.argv[1:] if argv is None else argv

@@ -1,4 +1,5 @@
-"""The package's shape: no import cycle inside ``lfjax/``, and imports only down its layers.
+"""The package's shape: no import cycle inside ``lfjax/`` (nor with ``experiments/`` and
+``benchmarks/`` beside it), and imports only down lfjax's layers.
 
 Every import counts, also those inside functions or under ``if``: a lazy
 import only postpones a cycle to the first call, it does not remove it.
@@ -10,6 +11,8 @@ import ast
 from pathlib import Path
 
 PKG = Path(__file__).resolve().parents[1] / "lfjax"
+# the packages beside lfjax that import it (and each other), never imported by it
+ALL = ("lfjax", "experiments", "benchmarks")
 
 
 def module_name(path: Path) -> str:
@@ -19,9 +22,9 @@ def module_name(path: Path) -> str:
     return ".".join(parts)
 
 
-def import_graph() -> dict[str, set[str]]:
-    """``{module: modules of lfjax it imports}`` from the source, without importing anything."""
-    files = {module_name(p): p for p in sorted(PKG.rglob("*.py"))}
+def import_graph(packages: tuple[str, ...] = ("lfjax",)) -> dict[str, set[str]]:
+    """``{module: modules of these packages it imports}`` from the source, without importing anything."""
+    files = {module_name(p): p for pkg in packages for p in sorted((PKG.parent / pkg).rglob("*.py"))}
     graph: dict[str, set[str]] = {}
     for name, path in files.items():
         package = name if path.name == "__init__.py" else name.rpartition(".")[0]
@@ -78,6 +81,19 @@ def test_graph_sees_function_level_imports():
 def test_no_import_cycle():
     cycle = find_cycle(import_graph())
     assert cycle is None, "import cycle in lfjax: " + " -> ".join(cycle)
+
+
+def test_no_import_cycle_in_the_experiments_and_benchmarks():
+    """Their shared pieces sit below the commands that use them (``experiments.definitions``
+    under ``run`` and ``report``; ``benchmarks.timing`` under ``throughput`` and the
+    sections it runs), and lfjax imports neither."""
+    graph = import_graph(ALL)
+    assert {"experiments.run", "experiments.report", "benchmarks.throughput", "benchmarks.timing"} <= set(graph)
+    assert "experiments.report" in graph["experiments.run"]
+    assert "benchmarks.seed_devices" in graph["benchmarks.throughput"]
+    cycle = find_cycle(graph)
+    assert cycle is None, "import cycle: " + " -> ".join(cycle)
+    assert not {d for m, deps in graph.items() if m.startswith("lfjax") for d in deps if not d.startswith("lfjax")}
 
 
 # The layers, lowest first: a module imports only from its own layer or lower ones.

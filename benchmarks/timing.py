@@ -1,0 +1,270 @@
+"""The timing loops the benchmarks share: a compiled call's seconds, a run's train
+and warm-up chunks as the CLI drives them, the env alone, an earlier commit's
+training row from a worktree.
+
+Every figure: compiled, after warm-up, ``jax.block_until_ready``; compile time
+apart. The benchmark modules (``benchmarks.throughput`` and the ones it runs as
+sections, ``seed_devices``, ``sweep_devices``, ``data_shards``, ...) import these
+from here, so none of them imports another's entry point.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from lfjax import envs
+from lfjax.drivers import driver
+from lfjax.kernels.replay import Transition
+
+
+def timeit(fn, *args, repeats=5, inner=1):
+    """(compile seconds, min seconds per call, median seconds per call)."""
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn(*args))
+    compile_s = time.perf_counter() - t0
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for _ in range(inner):
+            out = fn(*args)
+        jax.block_until_ready(out)
+        times.append((time.perf_counter() - t0) / inner)
+    return compile_s, float(np.min(times)), float(np.median(times))
+
+
+def matmul_peak(n=1024, repeats=10):
+    a = jax.random.normal(jax.random.key(0), (n, n), jnp.float32)
+    f = jax.jit(lambda x: x @ x)
+    _, best, med = timeit(f, a, repeats=repeats, inner=5)
+    return dict(n=n, gflops_best=2 * n**3 / best / 1e9, gflops_median=2 * n**3 / med / 1e9)
+
+
+def memory_bandwidth(mbytes=64, repeats=10):
+    """GB/s of a jitted elementwise pass (read + write) over a float32 array: the
+    roofline of an optimiser step, which reads and writes every parameter."""
+    x = jnp.ones((mbytes * 2**20 // 4,), jnp.float32)
+    f = jax.jit(lambda x: x * 0.5 + 1.0)
+    _, best, med = timeit(f, x, repeats=repeats, inner=5)
+    return dict(
+        mbytes=mbytes, gbytes_per_s_best=2 * x.nbytes / best / 1e9, gbytes_per_s_median=2 * x.nbytes / med / 1e9
+    )
+
+
+def fake_batch(agent, spec, batch, seq_len):
+    k = jax.random.split(jax.random.key(1), 7)
+    b, s = batch, seq_len
+    obs, next_obs = ((jax.random.uniform(k_o, (b, s, spec.obs_dim)) < 0.1).astype(spec.obs_dtype) for k_o in k[:2])
+    return Transition(
+        obs=obs,
+        action=jax.random.randint(k[2], (b, s), 0, spec.num_actions),
+        reward=jax.random.normal(k[3], (b, s)),
+        terminated=jax.random.bernoulli(k[4], 0.05, (b, s)),
+        # Not obs itself: with next_obs == obs, XLA shares the online net's
+        # forward over s_t and s_t+1 in DQN's update (the same input, the same
+        # weights), which no real batch allows; LF's differ by their context.
+        next_obs=next_obs,
+        is_first=jax.random.bernoulli(k[4], 0.05, (b, s)),
+        context=None if agent.context_shape is None else jnp.abs(jax.random.normal(k[6], (b, s, *agent.context_shape))),
+    )
+
+
+def updates_in_scan(agent, batch, n):
+    """``n`` updates in one jitted ``lax.scan``: the parameters and optimiser
+    state are a loop carry, updated in place, as in the harness (a lone jitted
+    update must copy its non-donated inputs, which favours other layouts)."""
+
+    @jax.jit
+    def many(params, opt_state):
+        def body(c, _):
+            p, o = c
+            p, o, _ = agent.update(p, params, o, batch)
+            return (p, o), None
+
+        return jax.lax.scan(body, (params, opt_state), None, n)[0]
+
+    return many
+
+
+# A tiny LF run on Breakout (seed scaling, benchmarks.replay_size)
+TINY_RUN = dict(
+    agent="lf",
+    env="breakout",
+    progress=False,
+    layers=(32, 16),
+    total_steps=8000,
+    learning_starts=2000,
+    log_interval=2000,
+    num_envs=4,
+    batch_size=32,
+    train_every=4,
+)
+
+
+def train_timer(cfg, donate=True):
+    """A compiled, warmed-up run, driven as the CLI drives it (:mod:`lfjax.drivers.driver`):
+    ``(row, time_chunk)``, where ``time_chunk()`` runs the next train chunk and
+    returns its env steps per second (all runs)."""
+    s = driver.setup(cfg, donate=donate)
+    carry = driver.warm_up(s, driver.initial(s))
+    t0 = time.perf_counter()
+    carry, m = driver.step(s, carry)
+    jax.block_until_ready(m)
+    compile_s = time.perf_counter() - t0
+    box = dict(carry=carry)
+
+    def time_chunk() -> float:
+        t0 = time.perf_counter()
+        box["carry"], m = driver.step(s, box["carry"])
+        jax.block_until_ready(m)
+        return s.trainer.shape.chunk_steps * s.grid.num_runs / (time.perf_counter() - t0)
+
+    row = dict(
+        env=cfg.env,
+        agent=cfg.agent,
+        layer_update=cfg.layer_update if cfg.agent in ("lf", "ad") else "-",
+        num_seeds=cfg.num_seeds,
+        num_envs=cfg.num_envs,
+        batch=cfg.batch_size,
+        train_every=cfg.train_every,
+        context=cfg.context,
+        layers=list(cfg.layers),
+        runs=s.grid.num_runs,
+        chunk_steps=s.trainer.shape.chunk_steps,
+        first_chunk_s_incl_compile=compile_s,
+    )
+    return row, time_chunk
+
+
+def timed_chunks(cfg, chunks: int) -> dict:
+    """``chunks`` train chunks after :func:`train_timer`'s warm-up and compile: the median
+    chunk's env steps/s (all runs), the median and fastest chunk's seconds."""
+    row, time_chunk = train_timer(cfg)
+    steps = row["chunk_steps"] * row["runs"]
+    times = sorted(steps / time_chunk() for _ in range(chunks))
+    med = times[len(times) // 2]
+    return dict(
+        runs=row["runs"],
+        env_steps_per_s=steps / med,
+        chunk_s_median=med,
+        chunk_s_min=times[0],
+        first_chunk_s_incl_compile=row["first_chunk_s_incl_compile"],
+    )
+
+
+def bench_train(cfg, repeats=1, chunks=2, donate=True):
+    """Env steps per second of the harness's train chunks (after warm-up and compile).
+
+    ``donate=False``: the chunks keep their input state (a second replay per call),
+    as lfjax's driver did before it donated; for the side-by-side row.
+    """
+    row, time_chunk = train_timer(cfg, donate)
+    secs = sum(1 / time_chunk() for _ in range(chunks))
+    return dict(row, env_steps_per_s=chunks / secs)
+
+
+def bench_train_rounds(cfgs, rounds=3, between=None):
+    """Rows timed in rounds (every row one chunk per round, so that a drift of the
+    machine's speed moves all rows alike); each row's median. ``between(i)`` runs
+    after round ``i`` (the baseline's subprocess, interleaved in time)."""
+    timers = [train_timer(c) for c in cfgs]
+    rates = [[] for _ in cfgs]
+    for i in range(rounds):
+        for r, (_, time_chunk) in zip(rates, timers, strict=True):
+            r.append(time_chunk())
+        if between is not None:
+            between(i)
+    return [
+        dict(row, env_steps_per_s=float(np.median(r)), env_steps_per_s_rounds=r)
+        for (row, _), r in zip(timers, rates, strict=True)
+    ]
+
+
+def bench_acting(cfg, chunks=2):
+    """Env steps per second of the warm-up chunks (acting and replay writes, no updates)."""
+    s = driver.setup(cfg)
+    assert 1 + chunks <= s.trainer.shape.warmup_chunks, "every chunk timed must be a warm-up chunk"
+    carry, m = driver.step(s, driver.initial(s))  # chunk 0: compiles
+    jax.block_until_ready(m)
+    t0 = time.perf_counter()
+    for _ in range(chunks):
+        carry, m = driver.step(s, carry)
+    jax.block_until_ready(m)
+    return chunks * s.trainer.shape.chunk_steps * s.grid.num_runs / (time.perf_counter() - t0)
+
+
+def bench_env_alone(name, num_envs=16, steps=2000):
+    spec = envs.make_env(name)
+
+    @jax.jit
+    def run(key):
+        obs, state = envs.reset(spec, key, num_envs)
+
+        def body(c, k):
+            state = c
+            ka, ks = jax.random.split(k)
+            a = jax.random.randint(ka, (num_envs,), 0, spec.num_actions)
+            _, state, r, *_ = envs.step(spec, ks, state, a)
+            return state, r.sum()
+
+        return jax.lax.scan(body, state, jax.random.split(key, steps))[1].sum()
+
+    _, best, med = timeit(run, jax.random.key(0), repeats=3)
+    return dict(env=name, num_envs=num_envs, env_steps_per_s=steps * num_envs / med)
+
+
+# Run in an earlier commit's worktree, where bench_train lives in benchmarks.throughput
+# (today's throughput still has the name, imported from here)
+BASELINE_SCRIPT = """
+import json, sys
+from benchmarks.throughput import bench_train
+from lfjax.config import make_config
+env, tiny = sys.argv[1], json.loads(sys.argv[2])
+cfg = make_config(agent="lf", env=env, progress=False, **tiny)
+if not tiny:
+    cfg = make_config(dict(cfg.to_dict(), log_interval=8_000))
+print(json.dumps(bench_train(cfg, chunks=3)))
+"""
+
+
+# --quick's whole-training size (a baseline commit's row gets the same overrides)
+QUICK_TRAIN = dict(total_steps=4000, learning_starts=1000, log_interval=1000, layers=(16, 16))
+
+
+def baseline_train(commit: str, env: str, tiny: dict) -> dict:
+    """LF's training row (its own cpu preset) at an earlier commit, from a temporary
+    git worktree, in a subprocess: the same sitting as today's row beside it."""
+    repo = Path(__file__).resolve().parent.parent
+    with tempfile.TemporaryDirectory() as tmp:
+        wt = Path(tmp) / "baseline"
+        subprocess.run(
+            ["git", "-C", str(repo), "worktree", "add", "--detach", str(wt), commit], check=True, capture_output=True
+        )
+        try:
+            sha = subprocess.run(
+                ["git", "-C", str(wt), "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=True
+            ).stdout.strip()
+            proc = subprocess.run(
+                [sys.executable, "-c", BASELINE_SCRIPT, env, json.dumps(tiny)],
+                cwd=wt,
+                env=dict(os.environ, PYTHONPATH=str(wt)),
+                capture_output=True,
+                text=True,
+                check=False,
+            )
+        finally:
+            subprocess.run(["git", "-C", str(repo), "worktree", "remove", "--force", str(wt)], capture_output=True)
+    if proc.returncode != 0:
+        raise RuntimeError(f"baseline {commit} failed: {proc.stderr.strip().splitlines()[-1:]}")
+    row = json.loads(proc.stdout.strip().splitlines()[-1])
+    row.update(layer_update=f"fused @ {sha} (baseline)", baseline=sha)
+    return row
