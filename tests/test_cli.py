@@ -240,6 +240,27 @@ def test_evaluate_plays_the_saved_policy_on_another_env(smoke_run, capsys):
     assert len(result["return_per_head"]["act"]) == 2
 
 
+def test_distill_fits_students_to_a_saved_run_and_plays_them(smoke_run, tmp_path, capsys):
+    """experiments.distill end to end: the smoke run as the teacher, two students."""
+    from experiments import distill
+
+    out, _ = smoke_run
+    args = [f"teacher={out}", "seed=1", "students=dqn,lf", "states=400", "envs=4", "updates=30", "episodes=2"]
+    res = distill.main([*args, f"out={tmp_path / 'd.json'}"])
+    saved = json.loads((tmp_path / "d.json").read_text())
+    assert saved == json.loads(json.dumps(res)) and saved["seed"] == 1 and saved["env"] == "breakout"
+    assert (saved["states"], saved["held_out"]) == (400, 40)
+    assert set(saved["students"]) == {"dqn", "lf"}
+    lf = saved["students"]["lf"]
+    assert lf["play"]["heads"] == ["act", "cell0", "cell1", "cell2", "mean0-1", "mean0-2"]
+    assert len(lf["q_mse"]) == len(lf["greedy_agreement"]) == 6 and len(lf["train_loss_end"]) == 3
+    assert "| lf | " in capsys.readouterr().out
+    res = subprocess.run(
+        [sys.executable, "-m", "experiments.distill", f"teacher={tmp_path / 'none'}"], capture_output=True, text=True
+    )
+    assert res.returncode == 2 and res.stderr.startswith("error: ") and len(res.stderr.strip().splitlines()) == 1
+
+
 EVAL_BAD = [
     (["episodes=lots"], "episodes='lots': expected an integer"),
     (["episode=3"], "unknown key 'episode' (did you mean episodes?); accepted keys: env, episodes, epsilon, out, seed"),
