@@ -1,6 +1,6 @@
 """Distillation: can the local rule's cells represent a policy that plays the game?
 
-    python -m experiments.distill teacher=DIR [seed=0] [students=lf,ad,dqn] [states=200000]
+    python -m experiments.distill teacher=DIR [seed=0] [students=lf,ad,dqn,dqn_minatar] [states=200000]
         [updates=20000] [batch=128] [envs=16] [epsilon=0.05] [episodes=64] [out=FILE]
 
 On Asterix the replay learner's LF stays at random by 1M steps while the
@@ -8,12 +8,14 @@ conv ``dqn_minatar`` reaches ~12 in the same harness (FINDINGS s.1). This
 separates what the cell can *represent and fit* from what Q-learning makes
 of it: a trained teacher (any finished run, e.g. ``asterix-dqn_minatar``)
 plays ``envs`` envs at ``epsilon`` and its Q-values of every visited state
-are the targets; each student (the cpu preset's ``lf``, ``ad`` and matched
-``dqn``, from scratch) regresses them with its own losses (LF and AD: every
-cell towards the teacher's Q of a random action, through ``Agent.fit``, no
-error crossing cells; the MLP by backprop), then plays the game. Fixed targets
-and no bootstrap: a student that fits and plays well here can represent a
-good policy, so its replay run's failure is the learning, not the cell.
+are the targets. Each student, from scratch, regresses them with its own
+losses: the cpu preset's ``lf`` and ``ad`` (every cell towards the teacher's
+Q of a random action, through ``Agent.fit``, no error crossing cells), the
+matched MLP ``dqn`` and the conv ``dqn_minatar`` (the protocol's control: how
+much of the teacher a student of its own network recovers) by backprop. Then
+each plays the game. Fixed targets and no bootstrap: a student that fits and
+plays well here can represent a good policy, so its replay run's failure is
+the learning, not the cell.
 
 The students read no context (``forward_connections=false recurrent=false``):
 the states are i.i.d. samples of the teacher's episodes, which give no
@@ -60,7 +62,10 @@ KEYS = {
     "episodes": int,
     "out": str,
 }
-STUDENTS = ("lf", "ad", "dqn")
+# dqn_minatar: the conv net as its own student, the control of the protocol (off the
+# teacher's states and with fixed targets, how much of the teacher does a student of the
+# same network recover?)
+STUDENTS = ("lf", "ad", "dqn", "dqn_minatar")
 HELD_OUT = 0.1  # of the states, never fit: where the students' errors are measured
 
 
@@ -98,7 +103,7 @@ def collect(trainer, params, num_envs: int, steps: int, epsilon: float, key: jax
 def student_config(name: str, teacher_cfg, episodes: int):
     """The cpu preset's ``name`` on the teacher's env, reading no context."""
     over = dict(env=teacher_cfg.env, agent=name, preset="cpu", eval_episodes=episodes, progress=False)
-    if name != "dqn":
+    if name in ("lf", "ad"):
         over.update(forward_connections=False, recurrent=False)
     return make_config(over)
 
@@ -207,7 +212,7 @@ def main(argv: list[str] | None = None) -> dict:
         loss = np.asarray(loss)
         tail = loss[-max(1, len(loss) // 20) :].mean(0)
         result["students"][name] = dict(
-            layers=list(cfg.layers) if name != "dqn" else "matched MLP",
+            layers=list(cfg.layers) if name in ("lf", "ad") else {"dqn": "matched MLP"}.get(name, "conv"),
             num_params=trainer.agent.num_params,
             train_loss_end=[float(x) for x in tail],
             **fit_scores(trainer.agent, trainer.heads, params, test_set),

@@ -28,15 +28,16 @@ def test_collect_records_the_teachers_states_and_its_q_there():
     assert len({tuple(np.asarray(o)) for o in data.obs}) > 10  # the envs moved
 
 
-@pytest.mark.parametrize("name", ["lf", "ad", "dqn"])
+@pytest.mark.parametrize("name", ["lf", "ad", "dqn", "dqn_minatar"])
 def test_a_student_fits_fixed_targets_with_its_own_losses(name):
     """Targets that depend on a few of the (binary) inputs: every head's error on the
     states it was fit on falls well below the fresh student's, with each of LF's and
     AD's cells fit by its own loss (no error crosses cells)."""
     teacher_cfg = make_config(agent="dqn", **TINY)
     cfg = distill.student_config(name, teacher_cfg, episodes=2)
-    assert (cfg.forward_connections, cfg.recurrent) == ((False, False) if name != "dqn" else (True, False))
-    trainer = make_trainer(make_config(cfg.to_dict(), **({"layers": (32, 16)} if name != "dqn" else {})))
+    local = name in ("lf", "ad")
+    assert (cfg.forward_connections, cfg.recurrent) == ((False, False) if local else (True, False))
+    trainer = make_trainer(make_config(cfg.to_dict(), **({"layers": (32, 16)} if local else {})))
     k_obs, k_w, k_fit = jax.random.split(jax.random.key(2), 3)
     d, a = trainer.env.obs_dim, trainer.env.num_actions
     obs = (jax.random.uniform(k_obs, (2000, d)) < 0.1).astype(jnp.float32)
@@ -53,7 +54,7 @@ def test_a_student_fits_fixed_targets_with_its_own_losses(name):
     ("args", "msg"),
     [
         ([], "teacher=DIR is required"),
-        (["teacher=x", "students=lf,pqn"], "students='lf,pqn': choose from lf,ad,dqn"),
+        (["teacher=x", "students=lf,pqn"], "students='lf,pqn': choose from lf,ad,dqn,dqn_minatar"),
         (["teacher=x", "states=50", "envs=16"], "states=50: give at least 10 x envs"),
         (["teacher=x", "epsilon=2"], "epsilon=2.0: must be in"),
         (["teacher=x", "updates=0"], "updates=0: must be >= 1"),
