@@ -241,7 +241,8 @@ def plot_heads_along(runs: dict, games, variant: str, path: Path, title: str) ->
 
 
 def _fmt(x: float, digits: int = 1) -> str:
-    return "-" if x is None or not np.isfinite(x) else f"{x:.{digits}f}"
+    # round first: a value that rounds to zero prints 0.0, not -0.0
+    return "-" if x is None or not np.isfinite(x) else f"{round(float(x), digits) + 0.0:.{digits}f}"
 
 
 def _cell(rec: RunRecord | None) -> str:

@@ -471,6 +471,7 @@ def test_the_numpy_section_judges_the_two_games_alike_or_not_and_gives_one_sitti
     assert "Speed: not measured yet" in md
     del runs[("breakout_numpy", "lf")]
     assert "Waiting for runs: breakout (lf)." in "\n".join(report.numpy_section(runs, ["breakout", "breakout_numpy"]))
+    assert (report._fmt(-0.04), report._fmt(-0.06), report._fmt(float("nan"))) == ("0.0", "-0.1", "-")
 
 
 def test_the_report_reads_the_newest_host_env_sitting_and_passes_over_quick_ones(tmp_path):
