@@ -1,6 +1,6 @@
 """Distillation: can the local rule's cells represent a policy that plays the game?
 
-    python -m experiments.distill teacher=DIR [seed=0] [students=lf,ad,dqn,dqn_minatar] [states=200000]
+    python -m experiments.distill teacher=DIR [seed=0] [students=lf,ad,dqn,dqn_ad,dqn_minatar] [states=200000]
         [updates=20000] [batch=128] [envs=16] [epsilon=0.05] [episodes=64] [out=FILE]
 
 On Asterix the replay learner's LF stays at random by 1M steps while the
@@ -11,8 +11,9 @@ plays ``envs`` envs at ``epsilon`` and its Q-values of every visited state
 are the targets. Each student, from scratch, regresses them with its own
 losses: the cpu preset's ``lf`` and ``ad`` (every cell towards the teacher's
 Q of a random action, through ``Agent.fit``, no error crossing cells), the
-matched MLP ``dqn`` and the conv ``dqn_minatar`` (the protocol's control: how
-much of the teacher a student of its own network recovers) by backprop. Then
+matched MLP ``dqn``, the MLP ``dqn_ad`` with as many parameters as ``ad``, and
+the conv ``dqn_minatar`` (the protocol's control: how much of the teacher a
+student of its own network recovers) by backprop. Then
 each plays the game. Fixed targets and no bootstrap: a student that fits and
 plays well here can represent a good policy, so its replay run's failure is
 the learning, not the cell.
@@ -42,6 +43,8 @@ import numpy as np
 
 from experiments.aggregate import mean_se
 from lfjax import envs
+from lfjax.agents.accounting import lf_accounting
+from lfjax.agents.dqn import matched_widths
 from lfjax.config import make_config, parse_args
 from lfjax.errors import ConfigError
 from lfjax.io.policy import load_params
@@ -64,8 +67,9 @@ KEYS = {
 }
 # dqn_minatar: the conv net as its own student, the control of the protocol (off the
 # teacher's states and with fixed targets, how much of the teacher does a student of the
-# same network recover?)
-STUDENTS = ("lf", "ad", "dqn", "dqn_minatar")
+# same network); dqn_ad: the MLP with as many parameters as the ad student (the cpu preset's
+# AD cell has ~3.6x LF's), so that a gap between ad and dqn is not the parameter count
+STUDENTS = ("lf", "ad", "dqn", "dqn_ad", "dqn_minatar")
 HELD_OUT = 0.1  # of the states, never fit: where the students' errors are measured
 
 
@@ -105,7 +109,20 @@ def student_config(name: str, teacher_cfg, episodes: int):
     over = dict(env=teacher_cfg.env, agent=name, preset="cpu", eval_episodes=episodes, progress=False)
     if name in ("lf", "ad"):
         over.update(forward_connections=False, recurrent=False)
+    if name == "dqn_ad":
+        ad = student_config("ad", teacher_cfg, episodes)
+        env = envs.make_env(ad.env, ad.sticky_prob, ad.max_episode_steps)
+        target = lf_accounting(ad, env.obs_dim, env.num_actions).num_params
+        shape = make_config(dict(over, agent="dqn")).layers  # the matched MLP's shape, scaled
+        over.update(agent="dqn", dqn_layers=matched_widths(target, env.obs_dim, env.num_actions, shape))
     return make_config(over)
+
+
+def describe_net(name: str, cfg) -> list[int] | str:
+    """The student's widths: cells (lf, ad), MLP layers (dqn), or the conv net."""
+    if name in ("lf", "ad"):
+        return list(cfg.layers)
+    return "conv" if name == "dqn_minatar" else list(cfg.dqn_layers or ()) or "matched MLP"
 
 
 def distil(agent, data: Visits, updates: int, batch: int, key: jax.Array):
@@ -212,7 +229,7 @@ def main(argv: list[str] | None = None) -> dict:
         loss = np.asarray(loss)
         tail = loss[-max(1, len(loss) // 20) :].mean(0)
         result["students"][name] = dict(
-            layers=list(cfg.layers) if name in ("lf", "ad") else {"dqn": "matched MLP"}.get(name, "conv"),
+            layers=describe_net(name, cfg),
             num_params=trainer.agent.num_params,
             train_loss_end=[float(x) for x in tail],
             **fit_scores(trainer.agent, trainer.heads, params, test_set),

@@ -54,7 +54,7 @@ def test_a_student_fits_fixed_targets_with_its_own_losses(name):
     ("args", "msg"),
     [
         ([], "teacher=DIR is required"),
-        (["teacher=x", "students=lf,pqn"], "students='lf,pqn': choose from lf,ad,dqn,dqn_minatar"),
+        (["teacher=x", "students=lf,pqn"], "students='lf,pqn': choose from lf,ad,dqn,dqn_ad,dqn_minatar"),
         (["teacher=x", "states=50", "envs=16"], "states=50: give at least 10 x envs"),
         (["teacher=x", "epsilon=2"], "epsilon=2.0: must be in"),
         (["teacher=x", "updates=0"], "updates=0: must be >= 1"),
@@ -64,3 +64,14 @@ def test_a_student_fits_fixed_targets_with_its_own_losses(name):
 def test_bad_arguments_are_one_line_errors(args, msg):
     with pytest.raises(ConfigError, match=msg.replace("(", r"\(").replace("[", r"\[")):
         distill.parse(args)
+
+
+def test_the_mlp_matched_to_ad_has_ads_parameter_count():
+    from lfjax.agents.accounting import lf_accounting
+
+    teacher_cfg = make_config(agent="dqn", **TINY)
+    ad, mlp, lf = (make_trainer(distill.student_config(n, teacher_cfg, 2)).agent for n in ("ad", "dqn_ad", "dqn"))
+    assert abs(mlp.num_params - ad.num_params) < 0.01 * ad.num_params
+    assert mlp.num_params > 2 * lf.num_params  # the AD cell's own count, not LF's
+    ad_cfg = distill.student_config("ad", teacher_cfg, 2)
+    assert lf_accounting(ad_cfg, 400, 3).num_params == ad.num_params
