@@ -109,6 +109,12 @@ def student_config(name: str, teacher_cfg, episodes: int):
     over = dict(env=teacher_cfg.env, agent=name, preset="cpu", eval_episodes=episodes, progress=False)
     if name in ("lf", "ad"):
         over.update(forward_connections=False, recurrent=False)
+    if name == "dqn_minatar":
+        # the other students' optimiser and loss, so that the control differs from them in the
+        # network only: on its own (RMSprop whose eps 0.01 is added to the gradient's std, Huber)
+        # it fit worst of all and played at random (Asterix: held-out MSE 0.016, eval 1.05;
+        # results/distill/asterix-dqn_minatar-seed0-conv-rmsprop.json, made at commit 2a8fdbe)
+        over.update(optimizer="adam", lr=3e-4, loss="mse")
     if name == "dqn_ad":
         ad = student_config("ad", teacher_cfg, episodes)
         env = envs.make_env(ad.env, ad.sticky_prob, ad.max_episode_steps)
