@@ -171,10 +171,14 @@ def fit_scores(agent, heads: np.ndarray, params, data: Visits) -> dict:
 def play(trainer, params, key: jax.Array) -> dict:
     """The harness's evaluation (every head at ``eval_epsilon``, the acting head greedy)."""
     res = jax.jit(trainer.evaluate)(params, key)
+    per_head = [mean_se(np.asarray(r)) for r in res.returns]
+    greedy = mean_se(np.asarray(res.greedy_returns))
     return dict(
         heads=list(trainer.head_names),
-        returns=[mean_se(np.asarray(r))[0] for r in res.returns],
-        greedy=mean_se(np.asarray(res.greedy_returns))[0],
+        returns=[m for m, _ in per_head],
+        returns_se=[se for _, se in per_head],
+        greedy=greedy[0],
+        greedy_se=greedy[1],
     )
 
 
