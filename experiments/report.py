@@ -473,7 +473,7 @@ def numpy_section(runs: dict, games, variant: str = "lf", speed: dict | None = N
     for g in (g for g in games if not g.endswith(NUMPY_SUFFIX)):
         jx, nx = runs.get((g, variant)), runs.get((g + NUMPY_SUFFIX, variant))
         if not (jx and jx.done and nx and nx.done):
-            waiting.append(f"{g} ({variant})")
+            waiting.append(f"{g}-{variant} and {g}{NUMPY_SUFFIX}-{variant}")
             continue
         d = difference(train_return(nx), train_return(jx))
         alike = "yes" if d.lo <= 0 <= d.hi else ("numpy higher" if d.lo > 0 else "gymnax higher")
@@ -481,7 +481,8 @@ def numpy_section(runs: dict, games, variant: str = "lf", speed: dict | None = N
             f"| {_title(g)} | {_cell(jx)} | {_cell(nx)} | {_fmt(d.diff)} [{_fmt(d.lo)}, {_fmt(d.hi)}] | {alike} |"
         )
     if waiting:
-        lines += ["", "Waiting for runs: " + "; ".join(waiting) + "."]
+        lines = lines[:-2] if len(lines) == 4 else lines + [""]  # no row yet: no table
+        lines += ["Waiting for runs: " + "; ".join(waiting) + "."]
     lines.append("")
     if speed is None:
         lines.append("Speed: not measured yet (`python -m benchmarks.host_env`, alone on the machine).")
@@ -498,6 +499,7 @@ def numpy_section(runs: dict, games, variant: str = "lf", speed: dict | None = N
                 f"| `{r['env']}` | {r['train_env_steps_per_s']:,.0f} | {r['acting_env_steps_per_s']:,.0f} "
                 f"| {r['env_alone_env_steps_per_s']:,.0f} |"
             )
+        lines.append("")
         for what, key in (("training", "train"), ("acting", "acting"), ("the env alone", "env_alone")):
             lines.append(f"- numpy over gymnax, {what}: {speed['ratios'][key]:.2f}x")
     return lines + [""]
