@@ -470,7 +470,8 @@ def test_the_numpy_section_judges_the_two_games_alike_or_not_and_gives_one_sitti
     assert "| -15.0 [" in md and "| gymnax higher |" in md
     assert "Speed: not measured yet" in md
     del runs[("breakout_numpy", "lf")]
-    assert "Waiting for runs: breakout-lf and breakout_numpy-lf." in "\n".join(report.numpy_section(runs, ["breakout", "breakout_numpy"]))
+    md = "\n".join(report.numpy_section(runs, ["breakout", "breakout_numpy"]))
+    assert "Waiting for runs: breakout-lf and breakout_numpy-lf." in md
     assert (report._fmt(-0.04), report._fmt(-0.06), report._fmt(float("nan"))) == ("0.0", "-0.1", "-")
 
 
