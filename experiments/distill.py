@@ -49,7 +49,7 @@ from lfjax.config import make_config, parse_args
 from lfjax.errors import ConfigError
 from lfjax.io.policy import load_params
 from lfjax.io.store import CheckpointError
-from lfjax.learners.rollout import broadcast, epsilon_greedy, q_batch, reset_where
+from lfjax.learners.rollout import act_on_head, broadcast, q_batch, reset_where
 from lfjax.learners.trainer import make_trainer
 
 OUT = Path(__file__).parent / "results" / "distill"
@@ -67,7 +67,7 @@ KEYS = {
 }
 # dqn_minatar: the conv net as its own student, the control of the protocol (off the
 # teacher's states and with fixed targets, how much of the teacher does a student of the
-# same network); dqn_ad: the MLP with as many parameters as the ad student (the cpu preset's
+# same network recover?); dqn_ad: the MLP with as many parameters as the ad student (the cpu preset's
 # AD cell has ~3.6x LF's), so that a gap between ad and dqn is not the parameter count
 STUDENTS = ("lf", "ad", "dqn", "dqn_ad", "dqn_minatar")
 HELD_OUT = 0.1  # of the states, never fit: where the students' errors are measured
@@ -92,9 +92,7 @@ def collect(trainer, params, num_envs: int, steps: int, epsilon: float, key: jax
         def body(c, k):
             obs, state, ctx = c
             k_act, k_env = jax.random.split(k)
-            q, ctx_new = q_batch(agent, params, ctx, obs)
-            q_head = jnp.einsum("eca,c->ea", q, w)
-            a = jax.vmap(epsilon_greedy, in_axes=(0, 0, None))(jax.random.split(k_act, num_envs), q_head, epsilon)
+            a, q_head, ctx_new = act_on_head(agent, params, ctx, obs, w, epsilon, k_act)
             obs_new, state, _, term, trunc, _ = envs.step(env, k_env, state, a)
             return (obs_new, state, reset_where(term | trunc, ctx_new)), (obs, q_head)
 
@@ -183,8 +181,8 @@ def play(trainer, params, key: jax.Array) -> dict:
 
 
 def parse(argv: list[str]) -> dict:
-    opts = dict(seed=0, students=",".join(STUDENTS), states=200_000, updates=20_000, batch=128, envs=16, epsilon=0.05)
-    opts["episodes"], opts["out"] = 64, ""
+    opts = dict(seed=0, students=",".join(STUDENTS), states=200_000, updates=20_000, batch=128, envs=16)
+    opts.update(epsilon=0.05, episodes=64, out="")
     opts.update(parse_args(argv, KEYS, "teacher=experiments/results/runs/cpu/asterix-dqn_minatar"))
     if "teacher" not in opts:
         raise ConfigError("teacher=DIR is required: a finished run's directory (config.json, checkpoint/)")

@@ -461,15 +461,7 @@ def numpy_section(runs: dict, games, variant: str = "lf", speed: dict | None = N
     mean training returns (numpy minus gymnax) with its 95% bootstrap interval over seeds,
     and the speed of the two from one sitting of ``benchmarks.host_env`` (the runs' own
     walls come from different sittings and loads, so they are not set side by side)."""
-    lines = [
-        "gymnax against the original (the same agent, preset, seeds and steps): difference of mean training "
-        "returns, numpy minus gymnax, with a 95% percentile-bootstrap interval over seeds; the two are alike at "
-        "this budget where the interval holds 0.",
-        "",
-        "| game | gymnax: train / eval | numpy: train / eval | difference [95% CI] | alike? |",
-        "|---|---|---|---|---|",
-    ]
-    waiting = []
+    rows, waiting = [], []
     for g in (g for g in games if not g.endswith(NUMPY_SUFFIX)):
         jx, nx = runs.get((g, variant)), runs.get((g + NUMPY_SUFFIX, variant))
         if not (jx and jx.done and nx and nx.done):
@@ -477,13 +469,23 @@ def numpy_section(runs: dict, games, variant: str = "lf", speed: dict | None = N
             continue
         d = difference(train_return(nx), train_return(jx))
         alike = "yes" if d.lo <= 0 <= d.hi else ("numpy higher" if d.lo > 0 else "gymnax higher")
-        lines.append(
+        rows.append(
             f"| {_title(g)} | {_cell(jx)} | {_cell(nx)} | {_fmt(d.diff)} [{_fmt(d.lo)}, {_fmt(d.hi)}] | {alike} |"
         )
+    lines = [
+        "gymnax against the original (the same agent, preset, seeds and steps): difference of mean training "
+        "returns, numpy minus gymnax, with a 95% percentile-bootstrap interval over seeds; the two are alike at "
+        "this budget where the interval holds 0.",
+        "",
+    ]
+    if rows:
+        lines += [
+            "| game | gymnax: train / eval | numpy: train / eval | difference [95% CI] | alike? |",
+            "|---|---|---|---|---|",
+        ]
+        lines += rows + [""]
     if waiting:
-        lines = lines[:-2] if len(lines) == 4 else lines + [""]  # no row yet: no table
-        lines += ["Waiting for runs: " + "; ".join(waiting) + "."]
-    lines.append("")
+        lines += ["Waiting for runs: " + "; ".join(waiting) + ".", ""]
     if speed is None:
         lines.append("Speed: not measured yet (`python -m benchmarks.host_env`, alone on the machine).")
     else:

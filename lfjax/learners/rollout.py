@@ -278,13 +278,19 @@ def q_batch(agent: Agent, params, context, obs: jax.Array):
     return jax.vmap(agent.act, in_axes=(None, 0, 0))(params, context, obs)
 
 
-def act(static: Static, params, context, obs: jax.Array, weights: jax.Array, epsilon: jax.Array, key: jax.Array):
-    """Epsilon-greedy actions of ``E`` envs on the head ``weights [C]``:
-    ``(action [E], context' [E, ...])``; one key per env from ``key``."""
-    q, context_new = q_batch(static.agent, params, context, obs)
+def act_on_head(agent: Agent, params, context, obs: jax.Array, weights: jax.Array, epsilon: jax.Array, key: jax.Array):
+    """Epsilon-greedy actions of ``E`` envs on the head ``weights [C]``, and that head's
+    Q-values: ``(action [E], q_head [E, A], context' [E, ...])``; one key per env from ``key``."""
+    q, context_new = q_batch(agent, params, context, obs)
     q_head = jnp.einsum("eca,c->ea", q, weights)
     keys = jax.random.split(key, obs.shape[0])
     action = jax.vmap(epsilon_greedy, in_axes=(0, 0, None))(keys, q_head, epsilon)
+    return action, q_head, context_new
+
+
+def act(static: Static, params, context, obs: jax.Array, weights: jax.Array, epsilon: jax.Array, key: jax.Array):
+    """:func:`act_on_head` without the Q-values: ``(action [E], context' [E, ...])``."""
+    action, _, context_new = act_on_head(static.agent, params, context, obs, weights, epsilon, key)
     return action, context_new
 
 
