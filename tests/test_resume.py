@@ -95,15 +95,21 @@ def test_an_interrupt_inside_a_chunk_call_is_held_until_it_returns():
     new state exists to be checkpointed (the test above, made independent of timing)."""
     from lfjax.drivers.driver import interrupts_held
 
-    handlers = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
-    reached = []
-    with pytest.raises(KeyboardInterrupt):
-        with interrupts_held():
-            os.kill(os.getpid(), signal.SIGINT)
-            time.sleep(0.05)  # long enough for the handler to have run
-            reached.append("end of the block")
-    assert reached == ["end of the block"]
-    assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)) == handlers  # restored
+    # a process started in the background (nohup cmd &) inherits SIGINT ignored, and
+    # interrupts_held rightly raises nothing then: give this one Python's own handler
+    inherited = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        handlers = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
+        reached = []
+        with pytest.raises(KeyboardInterrupt):
+            with interrupts_held():
+                os.kill(os.getpid(), signal.SIGINT)
+                time.sleep(0.05)  # long enough for the handler to have run
+                reached.append("end of the block")
+        assert reached == ["end of the block"]
+        assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)) == handlers  # restored
+    finally:
+        signal.signal(signal.SIGINT, inherited)
 
 
 def test_divergence_stops_with_seed_and_step(tmp_path):
