@@ -45,7 +45,7 @@ from experiments.aggregate import mean_se
 from lfjax import envs
 from lfjax.agents.accounting import lf_accounting
 from lfjax.agents.dqn import matched_widths
-from lfjax.config import make_config, parse_args
+from lfjax.config import make_config, parse_args, wants_help
 from lfjax.errors import ConfigError
 from lfjax.io.policy import load_params
 from lfjax.io.store import CheckpointError
@@ -276,6 +276,9 @@ def table(result: dict) -> str:
 
 
 if __name__ == "__main__":
+    if wants_help(sys.argv[1:]):
+        print(__doc__)
+        sys.exit(0)
     try:
         main()
     except (ConfigError, CheckpointError) as e:

@@ -28,7 +28,7 @@ import numpy as np
 from experiments.aggregate import mean_se
 from experiments.definitions import MINATAR_GAMES
 from lfjax import envs
-from lfjax.config import parse_args
+from lfjax.config import parse_args, wants_help
 from lfjax.env_names import numpy_minatar_id
 from lfjax.errors import ConfigError
 
@@ -153,6 +153,9 @@ def main(argv: list[str] | None = None, out: Path = OUT) -> list[dict]:
 
 
 if __name__ == "__main__":
+    if wants_help(sys.argv[1:]):
+        print(__doc__)
+        sys.exit(0)
     try:
         main()
     except ConfigError as e:

@@ -27,6 +27,7 @@ from experiments.definitions import (
     run_dir,
     runs_of,
 )
+from lfjax.config import wants_help
 
 DEFAULT_ROOT = Path(__file__).resolve().parent / "results"
 PROTOCOL = (
@@ -559,6 +560,9 @@ def write_report(root: Path = DEFAULT_ROOT, md_path: Path | None = None) -> Path
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
+    if wants_help(argv):
+        print(__doc__)
+        return 0
     root = DEFAULT_ROOT
     for a in argv:
         if not a.startswith("root="):

@@ -181,9 +181,12 @@ def parse_args(argv: list[str]) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from lfjax.config import ConfigError, make_config
+    from lfjax.config import ConfigError, make_config, wants_help
 
     argv = sys.argv[1:] if argv is None else argv
+    if wants_help(argv):
+        print(f"{__doc__}\nNAME: one of {', '.join(EXPERIMENTS)}")
+        return 0
     try:
         args = parse_args(argv)
         specs = runs_of(args["name"], args["budget"], args["games"], args["agents"])

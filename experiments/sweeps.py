@@ -505,9 +505,12 @@ def write_report() -> Path:
 
 def main(argv: list[str] | None = None) -> int:
     from experiments.run import split_cpu
-    from lfjax.config import ConfigError, make_config
+    from lfjax.config import ConfigError, make_config, wants_help
 
     argv = sys.argv[1:] if argv is None else argv
+    if wants_help(argv):
+        print(f"{__doc__}\nNAME: one of {', '.join(SWEEPS)}")
+        return 0
     if argv == ["report"]:
         write_report()
         return 0

@@ -492,6 +492,14 @@ def parse_overrides(args: list[str]) -> dict:
     return out
 
 
+HELP_FLAGS = ("-h", "--help", "help")
+
+
+def wants_help(args: list[str]) -> bool:
+    """Whether a command line asks for its usage (``-h``, ``--help`` or ``help`` anywhere)."""
+    return any(a in HELP_FLAGS for a in args)
+
+
 def parse_args(args: list[str], fields: dict[str, type], example: str) -> dict:
     """Another command's ``key=value`` arguments, parsed and reported as :func:`parse_overrides` does.
 

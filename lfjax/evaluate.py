@@ -15,7 +15,7 @@ import dataclasses
 import json
 import sys
 
-from lfjax.config import ConfigError, parse_args
+from lfjax.config import ConfigError, parse_args, wants_help
 from lfjax.env_names import is_gymnasium
 
 USAGE = "usage: python -m lfjax.evaluate out=DIR [episodes=N] [epsilon=X] [seed=K] [video=true] [env=NAME]"
@@ -24,7 +24,7 @@ ARGS = {"out": str, "episodes": int, "epsilon": float, "seed": int, "video": boo
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    if any(a in ("-h", "--help", "help") for a in argv):
+    if wants_help(argv):
         print(USAGE)
         return 0
     try:

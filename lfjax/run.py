@@ -24,7 +24,7 @@ import numpy as np
 
 from lfjax.agents import make_agent
 from lfjax.agents.accounting import accounting, lf_accounting
-from lfjax.config import Config, ConfigError, make_config, parse_overrides, run_shape
+from lfjax.config import Config, ConfigError, make_config, parse_overrides, run_shape, wants_help
 from lfjax.drivers import driver
 from lfjax.drivers.driver import check_finite
 from lfjax.drivers.sharding import initialize_from_env, resolve_data_shards
@@ -325,7 +325,7 @@ def graceful_stop_signals() -> None:
 
 def run_cli(argv: list[str]) -> int:
     graceful_stop_signals()
-    if any(a in ("-h", "--help", "help") for a in argv):
+    if wants_help(argv):
         print(USAGE)
         return 0
     try:

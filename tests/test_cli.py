@@ -3,8 +3,10 @@
 import csv
 import importlib.util
 import json
+import os
 import subprocess
 import sys
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -304,3 +306,25 @@ def test_evaluate_errors_read_like_train(tmp_path):
         == ("error: unknown key 'sed' (did you mean seed?)")
     )
     assert ev.endswith("; accepted keys: env, episodes, epsilon, out, seed, video")
+
+
+HELPED = [
+    ("lfjax.train", "usage: python -m lfjax.train"),
+    ("lfjax.evaluate", "usage: python -m lfjax.evaluate"),
+    ("experiments.run", "NAME: one of minatar"),
+    ("experiments.sweeps", "NAME: one of asterix"),
+    ("experiments.report", "python -m experiments.report"),
+    ("experiments.distill", "python -m experiments.distill teacher=DIR"),
+    ("experiments.env_check", "python -m experiments.env_check"),
+]
+
+
+@pytest.mark.parametrize("module,usage", HELPED, ids=[m for m, _ in HELPED])
+def test_every_command_prints_its_usage_on_help_and_runs_nothing(module, usage, tmp_path):
+    # from an empty directory: a command that ran instead of printing would write there or fail
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    cmd = [sys.executable, "-m", module, "--help"]
+    res = subprocess.run(cmd, capture_output=True, text=True, cwd=tmp_path, timeout=120, env=env)
+    assert res.returncode == 0, res.stderr
+    assert usage in res.stdout
+    assert list(tmp_path.iterdir()) == []
