@@ -136,6 +136,14 @@ SWEEPS = {
             # the matrix's asterix-ad (the cpu preset today: epsilon over half the run, 5.8 at 1M) at
             # the AD reference's widths: the one setting of the reference's network not yet moved
             "ad-cpu-eps500k-wide": dict(agent="ad", eps_fraction=0.5, layers=(128, 96, 96)),
+            # the matrix's asterix-ad at 4x the updates per env step with the same samples per env
+            # step (batch 32 every 2 env steps, a target copy every 1000: 500 updates per target
+            # period, as the matrix's). The conv net learns Asterix at dqn_minatar's update count and
+            # not at the cpu schedule's (conv-16envs against conv-cpu-schedule); for AD the update
+            # count alone has not been moved (ad-burnin-te4 also doubled the updates per target period)
+            "ad-cpu-eps500k-b32-te2": dict(
+                agent="ad", eps_fraction=0.5, batch_size=32, train_every=2, target_update_every=1000
+            ),
         },
         curve_at=(100_000, 200_000, 300_000, 400_000, 500_000, 600_000, 1_000_000),
     ),
