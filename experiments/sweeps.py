@@ -200,6 +200,21 @@ SWEEPS = {
         },
         curve_at=(100_000, 200_000, 300_000, 400_000, 500_000, 600_000, 1_000_000),
     ),
+    "dqn-layernorm": Sweep(
+        "dqn-layernorm",
+        "Is the matched MLP DQN held back by the normalisation that LF's cpu cell has and it has not? The "
+        "MinAtar cpu preset gives lf LayerNorm in every cell (FINDINGS s.2) and the matched MLP none; on Freeway "
+        "the matrix's dqn trains to 28.6 against lf's 49.2 and the MinAtar DQN's ~47 "
+        "(experiments/results/runs/cpu/freeway-dqn: the same config without layer_norm, seeds 0-2). Here the "
+        "same MLP with LayerNorm after every hidden relu, seeds 0-1.",
+        dict(agent="dqn", total_steps=1_000_000, num_seeds=2, checkpoint_every=250_000, layer_norm=True),
+        {
+            "freeway-dqn-layernorm": dict(env="freeway"),
+            "asterix-dqn-layernorm": dict(env="asterix"),
+            "seaquest-dqn-layernorm": dict(env="seaquest"),
+        },
+        curve_at=(100_000, 200_000, 300_000, 400_000, 500_000, 600_000, 1_000_000),
+    ),
     "minatar-numpy": Sweep(
         "minatar-numpy",
         "Does lf learn the original numpy MinAtar (gymnasium:MinAtar/Breakout-v1, sticky actions in the env, "
