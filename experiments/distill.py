@@ -1,6 +1,6 @@
 """Distillation: can the local rule's cells represent a policy that plays the game?
 
-    python -m experiments.distill teacher=DIR [seed=0] [students=lf,ad,dqn,dqn_ad,dqn_minatar] [states=200000]
+    python -m experiments.distill teacher=DIR [seed=0] [students=lf,ad,dqn,dqn_ad,dqn_minatar,lf_skip] [states=200000]
         [updates=20000] [batch=128] [envs=16] [epsilon=0.05] [episodes=64] [out=FILE]
 
 On Asterix the replay learner's LF stays at random by 1M steps while the
@@ -69,7 +69,10 @@ KEYS = {
 # teacher's states and with fixed targets, how much of the teacher does a student of the
 # same network recover?); dqn_ad: the MLP with as many parameters as the ad student (the cpu preset's
 # AD cell has ~3.6x LF's), so that a gap between ad and dqn is not the parameter count
-STUDENTS = ("lf", "ad", "dqn", "dqn_ad", "dqn_minatar")
+# lf_skip: lf whose every cell above the first also reads x_t (AD's input skip): with both
+# teachers LF's bottom cell alone played best and its upper cells, which see only h of the
+# cell below, worst, where AD's (which read x_t) did not (FINDINGS s.1)
+STUDENTS = ("lf", "ad", "dqn", "dqn_ad", "dqn_minatar", "lf_skip")
 HELD_OUT = 0.1  # of the states, never fit: where the students' errors are measured
 
 
@@ -105,7 +108,9 @@ def collect(trainer, params, num_envs: int, steps: int, epsilon: float, key: jax
 def student_config(name: str, teacher_cfg, episodes: int):
     """The cpu preset's ``name`` on the teacher's env, reading no context."""
     over = dict(env=teacher_cfg.env, agent=name, preset="cpu", eval_episodes=episodes, progress=False)
-    if name in ("lf", "ad"):
+    if name == "lf_skip":
+        over.update(agent="lf", input_skip=True)
+    if over["agent"] in ("lf", "ad"):
         over.update(forward_connections=False, recurrent=False)
     if name == "dqn_minatar":
         # the other students' optimiser and loss, so that the control differs from them in the
@@ -122,11 +127,11 @@ def student_config(name: str, teacher_cfg, episodes: int):
     return make_config(over)
 
 
-def describe_net(name: str, cfg) -> list[int] | str:
+def describe_net(cfg) -> list[int] | str:
     """The student's widths: cells (lf, ad), MLP layers (dqn), or the conv net."""
-    if name in ("lf", "ad"):
+    if cfg.agent in ("lf", "ad"):
         return list(cfg.layers)
-    return "conv" if name == "dqn_minatar" else list(cfg.dqn_layers or ()) or "matched MLP"
+    return "conv" if cfg.agent == "dqn_minatar" else list(cfg.dqn_layers or ()) or "matched MLP"
 
 
 def distil(agent, data: Visits, updates: int, batch: int, key: jax.Array):
@@ -230,14 +235,17 @@ def main(argv: list[str] | None = None) -> dict:
         students={},
     )
     print(f"distill: teacher {t_cfg.agent} on {t_cfg.env}: {result['teacher_play']}", flush=True)
-    for i, name in enumerate(opts["students"]):
+    for name in opts["students"]:
         cfg = student_config(name, t_cfg, opts["episodes"])
         trainer = make_trainer(cfg)
-        params, loss = distil(trainer.agent, fit_set, opts["updates"], opts["batch"], jax.random.fold_in(k_fit, i))
+        # keyed by the student's name, not its place in students=: a student's numbers do not
+        # depend on which others the command fits
+        k_student = jax.random.fold_in(k_fit, STUDENTS.index(name))
+        params, loss = distil(trainer.agent, fit_set, opts["updates"], opts["batch"], k_student)
         loss = np.asarray(loss)
         tail = loss[-max(1, len(loss) // 20) :].mean(0)
         result["students"][name] = dict(
-            layers=describe_net(name, cfg),
+            layers=describe_net(cfg),
             num_params=trainer.agent.num_params,
             train_loss_end=[float(x) for x in tail],
             **fit_scores(trainer.agent, trainer.heads, params, test_set),

@@ -257,6 +257,9 @@ def test_distill_fits_students_to_a_saved_run_and_plays_them(smoke_run, tmp_path
     assert lf["play"]["heads"] == ["act", "cell0", "cell1", "cell2", "mean0-1", "mean0-2"]
     assert len(lf["q_mse"]) == len(lf["greedy_agreement"]) == 6 and len(lf["train_loss_end"]) == 3
     assert "| lf | " in capsys.readouterr().out
+    # a student's numbers do not depend on which others the command fits
+    alone = distill.main([*args[:2], "students=lf", *args[3:], f"out={tmp_path / 'lf.json'}"])
+    assert alone["students"]["lf"] == res["students"]["lf"]
     res = subprocess.run(
         [sys.executable, "-m", "experiments.distill", f"teacher={tmp_path / 'none'}"], capture_output=True, text=True
     )

@@ -28,14 +28,14 @@ def test_collect_records_the_teachers_states_and_its_q_there():
     assert len({tuple(np.asarray(o)) for o in data.obs}) > 10  # the envs moved
 
 
-@pytest.mark.parametrize("name", ["lf", "ad", "dqn", "dqn_minatar"])
+@pytest.mark.parametrize("name", ["lf", "ad", "dqn", "dqn_minatar", "lf_skip"])
 def test_a_student_fits_fixed_targets_with_its_own_losses(name):
     """Targets that depend on a few of the (binary) inputs: every head's error on the
     states it was fit on falls well below the fresh student's, with each of LF's and
     AD's cells fit by its own loss (no error crosses cells)."""
     teacher_cfg = make_config(agent="dqn", **TINY)
     cfg = distill.student_config(name, teacher_cfg, episodes=2)
-    local = name in ("lf", "ad")
+    local = cfg.agent in ("lf", "ad")
     assert (cfg.forward_connections, cfg.recurrent) == ((False, False) if local else (True, False))
     trainer = make_trainer(make_config(cfg.to_dict(), **({"layers": (32, 16)} if local else {})))
     k_obs, k_w, k_fit = jax.random.split(jax.random.key(2), 3)
@@ -54,7 +54,7 @@ def test_a_student_fits_fixed_targets_with_its_own_losses(name):
     ("args", "msg"),
     [
         ([], "teacher=DIR is required"),
-        (["teacher=x", "students=lf,pqn"], "students='lf,pqn': choose from lf,ad,dqn,dqn_ad,dqn_minatar"),
+        (["teacher=x", "students=lf,pqn"], "students='lf,pqn': choose from lf,ad,dqn,dqn_ad,dqn_minatar,lf_skip"),
         (["teacher=x", "states=50", "envs=16"], "states=50: give at least 10 x envs"),
         (["teacher=x", "epsilon=2"], "epsilon=2.0: must be in"),
         (["teacher=x", "updates=0"], "updates=0: must be >= 1"),
@@ -75,3 +75,10 @@ def test_the_mlp_matched_to_ad_has_ads_parameter_count():
     assert mlp.num_params > 2 * lf.num_params  # the AD cell's own count, not LF's
     ad_cfg = distill.student_config("ad", teacher_cfg, 2)
     assert lf_accounting(ad_cfg, 400, 3).num_params == ad.num_params
+
+
+def test_lf_skip_is_lf_whose_upper_cells_also_read_the_observation():
+    teacher_cfg = make_config(agent="dqn", **TINY)
+    lf, skip = (distill.student_config(n, teacher_cfg, 2).to_dict() for n in ("lf", "lf_skip"))
+    assert skip.pop("input_skip") is True and lf.pop("input_skip") is False
+    assert skip == lf
