@@ -211,3 +211,12 @@ def test_host_env_times_the_experiments_run_on_both_envs():
         dict(train_env_steps_per_s=50.0, acting_env_steps_per_s=100.0, env_alone_env_steps_per_s=1e2),
     ]
     assert host_env.ratios(rows) == dict(train=0.5, acting=0.1, env_alone=0.01)
+
+
+def test_optimizer_ab_times_the_same_arithmetic_both_ways():
+    from benchmarks import optimizer_ab
+
+    for agent, env in (("lf", "breakout"), ("ad", "asterix")):  # unclipped and clipped
+        out = optimizer_ab.main(["--agent", agent, "--env", env, "--layers", "8,8", "--steps", "3", "--rounds", "1"])
+        assert out["max_param_diff"] < 1e-6, out
+        assert set(out["ms_per_step"]) == {"optax", "fused"} and out["fused_over_optax"] > 0
