@@ -1,4 +1,5 @@
 """``python -m experiments.run NAME budget=cpu|paper|tiny [games=a,b] [agents=x,y] [root=DIR] [cpu_devices=auto|N]``
+``[time_limit=90m]``
 
 Runs every (game, variant) of experiment NAME that is not finished yet, one
 ``lfjax`` run per pair with all seeds vmapped in one jit, then rewrites the
@@ -6,8 +7,12 @@ figures and RESULTS.md from whatever runs exist. ``cpu_devices``: the process
 splits the CPU into that many XLA devices and shards each run's seeds over
 them (``lfjax.drivers.sharding.split_cpu``); ``auto`` (the default) gives the
 most seeds of the runs to do, 1 keeps one device. Interrupt it at any time
-(Ctrl-C, or a crash): finished runs are never redone, an interrupted run
-resumes from its last full-state checkpoint (bit-exact, see lfjax.run).
+(Ctrl-C, kill -TERM, or a crash): finished runs are never redone, an
+interrupted run resumes from its last full-state checkpoint (bit-exact, see
+lfjax.run). ``time_limit`` (seconds, or 90s / 45m / 2h) ends the command so
+after that much wall time, as kill -TERM would: the running run checkpoints at
+the end of its current chunk (a run on a host env that cannot resume, such as
+LunarLander's, starts over next time).
 """
 
 from __future__ import annotations
@@ -19,6 +24,7 @@ from pathlib import Path
 
 from experiments import report
 from experiments.definitions import BUDGETS, EXPERIMENTS, RunSpec, run_dir, run_overrides, runs_of
+from lfjax.config import parse_duration  # no jax: lfjax.config imports no backend
 
 DEFAULT_ROOT = Path(__file__).resolve().parent / "results"
 # what may differ between the saved config.json of a run and a re-run of it
@@ -160,7 +166,14 @@ def parse_args(argv: list[str]) -> dict:
     if not argv or argv[0] not in EXPERIMENTS:
         raise ExperimentError(f"first argument: an experiment, one of {', '.join(EXPERIMENTS)}")
     args = dict(
-        name=argv[0], budget="cpu", games=None, agents=None, root=str(DEFAULT_ROOT), progress=True, cpu_devices="auto"
+        name=argv[0],
+        budget="cpu",
+        games=None,
+        agents=None,
+        root=str(DEFAULT_ROOT),
+        progress=True,
+        cpu_devices="auto",
+        time_limit=None,
     )
     keys = ", ".join(k for k in args if k != "name")
     for a in argv[1:]:
@@ -177,7 +190,14 @@ def parse_args(argv: list[str]) -> dict:
             args[k] = tuple(s.strip() for s in args[k].split(",") if s.strip())
     if isinstance(args["progress"], str):
         args["progress"] = args["progress"].lower() in ("1", "true", "yes", "on")
+    if args["time_limit"] is not None:
+        args["time_limit"] = parse_duration("time_limit", args["time_limit"])
     return args
+
+
+def argv_value(argv: list[str], key: str) -> str:
+    """``key``'s value as the command line spelled it."""
+    return next(a.split("=", 1)[1] for a in argv if a.startswith(f"{key}="))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -196,9 +216,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     # only now: lfjax.run imports gymnax, which starts the XLA backend (no more splitting)
-    from lfjax.run import Diverged, graceful_stop_signals
+    from lfjax.run import Diverged, graceful_stop_signals, stop_after
 
     graceful_stop_signals()  # end a sitting with kill -TERM: the running run checkpoints
+    timed_out = stop_after(args["time_limit"]) if args["time_limit"] else None
     root = Path(args["root"])
     rc = 0
     try:
@@ -210,7 +231,9 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"experiments: {spec.name} diverged: {e}", file=sys.stderr, flush=True)
                 rc = 3
     except KeyboardInterrupt:
-        print("experiments: interrupted; rerun the same command to continue", file=sys.stderr)
+        limit = f"time_limit={argv_value(argv, 'time_limit')}"
+        why = f"{limit} reached" if timed_out and timed_out.is_set() else "interrupted"
+        print(f"experiments: {why}; rerun the same command to continue", file=sys.stderr)
         rc = 130
     except (ExperimentError, ConfigError) as e:
         print(f"error: {e}", file=sys.stderr)

@@ -9,8 +9,10 @@ recorded (``diverged.json``) and not rerun. ``report`` writes
 ``experiments/SWEEPS.md`` from whatever runs exist.
 
 Every run here is one command anyone can rerun; the table gives the exact
-overrides next to the results. ``cpu_devices=auto|N`` among the arguments: as
-in ``experiments.run`` (each run's seeds sharded over that many CPU devices).
+overrides next to the results. ``cpu_devices=auto|N`` and ``time_limit=90m``
+among the arguments: as in ``experiments.run`` (each run's seeds sharded over
+that many CPU devices; the command ends after that much wall time as kill -TERM
+ends it, the running run checkpointed).
 """
 
 from __future__ import annotations
@@ -528,7 +530,7 @@ def write_report() -> Path:
 
 def main(argv: list[str] | None = None) -> int:
     from experiments.run import split_cpu
-    from lfjax.config import ConfigError, make_config, wants_help
+    from lfjax.config import ConfigError, make_config, parse_duration, wants_help
 
     argv = sys.argv[1:] if argv is None else argv
     if wants_help(argv):
@@ -541,27 +543,33 @@ def main(argv: list[str] | None = None) -> int:
         print(f"usage: python -m experiments.sweeps {{{'|'.join(SWEEPS)}}} [RUN ...] | report", file=sys.stderr)
         return 2
     sweep = SWEEPS[argv[0]]
-    choice = next((a.split("=", 1)[1] for a in argv[1:] if a.startswith("cpu_devices=")), "auto")
-    runs = [a for a in argv[1:] if not a.startswith("cpu_devices=")] or list(sweep.runs)
+    options = {k: a.split("=", 1)[1] for a in argv[1:] for k in ("cpu_devices", "time_limit") if a.startswith(f"{k}=")}
+    runs = [a for a in argv[1:] if "=" not in a] or list(sweep.runs)
     bad = [r for r in runs if r not in sweep.runs]
     if bad:
         print(f"error: run {bad[0]!r} not in sweep {sweep.name!r}; accepted: {', '.join(sweep.runs)}", file=sys.stderr)
         return 2
     try:
-        devices = split_cpu(choice, [make_config(overrides(sweep, r)) for r in runs])
+        unknown = [a for a in argv[1:] if "=" in a and a.split("=", 1)[0] not in options]
+        if unknown:
+            raise ConfigError(f"argument {unknown[0]!r}: accepted keys cpu_devices, time_limit (and run names)")
+        limit = parse_duration("time_limit", options["time_limit"]) if "time_limit" in options else None
+        devices = split_cpu(options.get("cpu_devices", "auto"), [make_config(overrides(sweep, r)) for r in runs])
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     # only now: lfjax.run imports gymnax, which starts the XLA backend (no more splitting)
-    from lfjax.run import graceful_stop_signals
+    from lfjax.run import graceful_stop_signals, stop_after
 
     graceful_stop_signals()
+    timed_out = stop_after(limit) if limit else None
     started = time.time()
     try:
         for run in runs:
             print(f"sweeps: {sweep.name}/{run}: {run_one(sweep, run, devices)}", flush=True)
     except KeyboardInterrupt:
-        print("sweeps: interrupted; rerun the same command to continue", file=sys.stderr)
+        why = f"time_limit={options['time_limit']} reached" if timed_out and timed_out.is_set() else "interrupted"
+        print(f"sweeps: {why}; rerun the same command to continue", file=sys.stderr)
         return 130
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)

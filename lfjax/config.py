@@ -493,6 +493,20 @@ def parse_overrides(args: list[str]) -> dict:
 
 
 HELP_FLAGS = ("-h", "--help", "help")
+_DURATION_UNITS = {"s": 1.0, "m": 60.0, "h": 3600.0}
+
+
+def parse_duration(key: str, text: str) -> float:
+    """Seconds from a command line's ``key=`` value: ``90`` or ``90s``, ``45m``, ``2h``; > 0."""
+    t = str(text).strip().lower()
+    scale = _DURATION_UNITS.get(t[-1:])
+    try:
+        seconds = float(t[:-1] if scale else t) * (scale or 1.0)
+    except ValueError:
+        raise ConfigError(f"{key}={text!r}: expected seconds or a duration such as 90s, 45m, 2h") from None
+    if not (math.isfinite(seconds) and seconds > 0):
+        raise ConfigError(f"{key}={text!r}: must be a duration > 0")
+    return seconds
 
 
 def wants_help(args: list[str]) -> bool:

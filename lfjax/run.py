@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import datetime
 import json
+import os
 import signal
 import sys
 import threading
@@ -308,6 +309,24 @@ def resume_config(overrides: dict) -> tuple[Config, Path]:
     saved = json.loads(path.read_text())
     saved.update({k: v for k, v in overrides.items() if k == "progress"}, resume=str(out), out=str(out))
     return make_config(saved), out
+
+
+def stop_after(seconds: float) -> threading.Event:
+    """SIGTERM to this process after ``seconds`` of wall time, so that under
+    :func:`graceful_stop_signals` a long command ends as ``kill -TERM`` ends it:
+    the chunk in flight returns, the running run checkpoints, the command exits
+    (a cluster job's wall-time limit, a session's end). Returns an event set
+    once the signal has been sent (to tell this stop from another)."""
+    fired = threading.Event()
+
+    def fire():
+        fired.set()
+        os.kill(os.getpid(), signal.SIGTERM)
+
+    timer = threading.Timer(seconds, fire)
+    timer.daemon = True  # a command that ends first is not kept alive by its timer
+    timer.start()
+    return fired
 
 
 def graceful_stop_signals() -> None:

@@ -117,9 +117,39 @@ def test_bad_arguments_are_one_line_errors(capsys):
     assert exprun.main(["nosuch"]) == 2
     assert exprun.main(["classic", "budget=huge"]) == 2
     assert exprun.main(["classic", "games=pong"]) == 2
+    assert exprun.main(["classic", "time_limit=soon"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 3 and all(line.startswith("error: ") for line in err)
+    assert len(err) == 4 and all(line.startswith("error: ") for line in err)
     assert "budget='huge'; accepted: cpu, paper, tiny" in err[1]
+    assert "time_limit='soon': expected seconds or a duration such as 90s, 45m, 2h" in err[3]
+
+
+def test_durations_by_hand():
+    from lfjax.config import ConfigError, parse_duration
+
+    assert [parse_duration("t", v) for v in ("90", "90s", "1.5m", "2h", " 45M ")] == [90, 90, 90, 7200, 2700]
+    for bad in ("0", "-5m", "inf", "h", "", "2d"):
+        with pytest.raises(ConfigError, match="time_limit="):
+            parse_duration("time_limit", bad)
+
+
+def test_stop_after_ends_the_process_as_kill_term_does():
+    import signal
+    import time
+
+    from lfjax.run import graceful_stop_signals, stop_after
+
+    handlers = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
+    try:
+        graceful_stop_signals()
+        fired = stop_after(0.2)
+        t0 = time.monotonic()
+        with pytest.raises(KeyboardInterrupt):
+            time.sleep(30)
+        assert fired.is_set() and 0.15 < time.monotonic() - t0 < 10
+    finally:
+        signal.signal(signal.SIGINT, handlers[0])
+        signal.signal(signal.SIGTERM, handlers[1])
 
 
 # ---------------------------------------------------------------------------
@@ -178,6 +208,26 @@ def test_finished_runs_are_skipped(tiny_root, capsys):
     assert exprun.main(["classic", "budget=tiny", f"root={tiny_root}", "progress=false", *SUBSETS["classic"]]) == 0
     assert capsys.readouterr().out.count("done, skipped") == 2
     assert {p: p.stat().st_mtime_ns for p in tiny_root.glob("runs/tiny/*/summary.json")} == before
+
+
+def test_a_time_limit_ends_the_command_and_the_same_command_then_finishes(tiny_root, tmp_path, capsys):
+    """time_limit: the command ends as kill -TERM ends it (exit 130, the run not done) and says
+    why; the same command without it then finishes the run to the uninterrupted run's numbers."""
+    import signal
+
+    argv = ["classic", "budget=tiny", f"root={tmp_path}", "progress=false", "games=cartpole", "agents=lf"]
+    handlers = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
+    try:
+        assert exprun.main([*argv, "time_limit=1s"]) == 130  # a tiny run compiles for longer than 1 s
+    finally:
+        signal.signal(signal.SIGINT, handlers[0])
+        signal.signal(signal.SIGTERM, handlers[1])
+    assert "experiments: time_limit=1s reached; rerun the same command to continue" in capsys.readouterr().err
+    d = exprun.run_dir(tmp_path, RunSpec("cartpole", "lf", "tiny"))
+    assert exprun.run_status(d) != "done"
+    assert exprun.main(argv) == 0
+    ref = exprun.run_dir(tiny_root, RunSpec("cartpole", "lf", "tiny"))
+    assert (d / "metrics.csv").read_text() == (ref / "metrics.csv").read_text()
 
 
 def test_interrupted_sweep_resumes_to_the_same_result(tiny_root, tmp_path, monkeypatch):

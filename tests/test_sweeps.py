@@ -245,3 +245,15 @@ def test_experiments_reject_a_bad_cpu_devices(tmp_path):
 
     assert exprun.main(["classic", "budget=tiny", f"root={tmp_path}", "cpu_devices=0"]) == 2
     assert exprun.main(["classic", "budget=tiny", f"root={tmp_path}", "cpu_devices=two"]) == 2
+
+
+def test_diagnostic_sweeps_reject_bad_keys_and_durations_in_one_line(capsys):
+    from experiments import sweeps
+
+    assert sweeps.main(["breakout", "time_limit=soon"]) == 2
+    assert sweeps.main(["breakout", "cpu_device=2"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [
+        "error: time_limit='soon': expected seconds or a duration such as 90s, 45m, 2h",
+        "error: argument 'cpu_device=2': accepted keys cpu_devices, time_limit (and run names)",
+    ]
