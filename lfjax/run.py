@@ -25,7 +25,7 @@ import numpy as np
 
 from lfjax.agents import make_agent
 from lfjax.agents.accounting import accounting, lf_accounting
-from lfjax.config import Config, ConfigError, make_config, parse_overrides, run_shape, wants_help
+from lfjax.config import Config, ConfigError, make_config, parse_duration, parse_overrides, run_shape, wants_help
 from lfjax.drivers import driver
 from lfjax.drivers.driver import check_finite
 from lfjax.drivers.sharding import initialize_from_env, resolve_data_shards
@@ -41,6 +41,8 @@ USAGE = """usage: python -m lfjax.train [key=value ...]
   agent=lf|ad|dqn|dqn_minatar   preset=cpu|paper   total_steps=N   num_seeds=N
   seed=N   out=DIR   data_shards=auto|N (auto: 2 for one seed on a 2+ core CPU)
   and every field of lfjax.config.Config (see README).
+  time_limit=90m|2h|SECONDS: end this sitting after that long as kill -TERM does
+  (a checkpoint at the end of the running chunk; continue with resume=OUT).
 """
 
 
@@ -249,13 +251,20 @@ def run(cfg: Config, out: Path, resume: bool = False) -> dict:
     after keeping the metrics so far and the last good checkpoint.
     """
     t_start = time.time()
-    s = driver.setup(cfg)
     pdir = process_dir(out)
-    pdir.mkdir(parents=True, exist_ok=True)
-    if not resume and jax.process_index() == 0:
+    try:
+        # the setup traces and the first state compiles for seconds: an interrupt then
+        # lands after them, not inside jax
+        with driver.interrupts_held():
+            s = driver.setup(cfg)
+            pdir.mkdir(parents=True, exist_ok=True)
+            announce(s, out)
+            carry = driver.resumed(s, pdir) if resume else driver.initial(s)
+    except KeyboardInterrupt:
+        print(f"lfjax: interrupted before the first chunk; nothing trained, {out} left as it was", file=sys.stderr)
+        raise
+    if not resume and jax.process_index() == 0:  # only now: a run directory with a config can be resumed
         atomic_write_text(out / "config.json", cfg.to_json())
-    announce(s, out)
-    carry = driver.resumed(s, pdir) if resume else driver.initial(s)
     start = carry.chunk
     if resume:
         print(f"lfjax: resuming {out} after {start * s.trainer.shape.chunk_steps} env steps", flush=True)
@@ -342,12 +351,21 @@ def graceful_stop_signals() -> None:
     signal.signal(signal.SIGTERM, stop)
 
 
+def split_time_limit(argv: list[str]) -> tuple[list[str], str | None]:
+    """``time_limit=`` apart from the run's keys: it bounds this sitting, not the run
+    (a resumed run may have another, or none), so it is not part of the config."""
+    limits = [a.split("=", 1)[1] for a in argv if a.startswith("time_limit=")]
+    return [a for a in argv if not a.startswith("time_limit=")], (limits[-1] if limits else None)
+
+
 def run_cli(argv: list[str]) -> int:
     graceful_stop_signals()
     if wants_help(argv):
         print(USAGE)
         return 0
     try:
+        argv, limit = split_time_limit(argv)
+        seconds = parse_duration("time_limit", limit) if limit is not None else None
         initialize_from_env()  # LFJAX_COORDINATOR etc.: one process of a multi-host run
         # Past __main__'s split of the CPU (if any): what the backend has decides auto
         cpus = len(jax.devices()) if jax.default_backend() == "cpu" else 0
@@ -365,9 +383,12 @@ def run_cli(argv: list[str]) -> int:
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    timed_out = stop_after(seconds) if seconds else None
     try:
         run(cfg, out, resume=bool(cfg.resume))
     except KeyboardInterrupt:
+        if timed_out is not None and timed_out.is_set():
+            print(f"lfjax: time_limit={limit} reached; continue with resume={out}", file=sys.stderr)
         return 130
     except ConfigError as e:  # e.g. a bad checkpoint found on resume
         print(f"error: {e}", file=sys.stderr)

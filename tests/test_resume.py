@@ -211,3 +211,50 @@ def test_interrupt_around_a_donated_chunk_loses_nothing_past_a_checkpoint(refere
     res = run_cli(f"resume={out}", "progress=false")
     assert res.returncode == 0, res.stderr
     assert rows(out) == rows(reference)
+
+
+ONE_SEED = [a for a in RUN if not a.startswith("num_seeds=")] + ["num_seeds=1"]  # data_shards=auto: 2 on 2+ cores
+
+
+@pytest.mark.parametrize("run", [ONE_SEED, RUN], ids=["one seed (data shards)", "two seeds"])
+def test_a_time_limit_ends_the_sitting_cleanly_wherever_it_lands(tmp_path, run):
+    """time_limit=1s lands in the setup, the first state's compile or a chunk: the command
+    says why and where things stand, exits 130 and never crashes (an interrupt raised
+    inside jax once left a data-sharded process to segfault at exit)."""
+    out = tmp_path / "run"
+    res = run_cli(*run, f"out={out}", "checkpoint_every=4000", "time_limit=1s")
+    assert res.returncode == 130, (res.returncode, res.stderr)
+    assert f"lfjax: time_limit=1s reached; continue with resume={out}" in res.stderr
+    assert "Traceback" not in res.stderr and "Fatal" not in res.stderr
+    if "interrupted before the first chunk" in res.stderr:
+        assert not (out / "config.json").exists()  # nothing to resume: the same command starts afresh
+        assert run_cli(*run, f"out={out}", "total_steps=2000").returncode == 0
+    else:
+        assert "checkpoint, metrics and parameters are in" in res.stderr
+        assert run_cli(f"resume={out}", "progress=false").returncode == 0
+
+
+def test_an_interrupt_while_the_first_state_compiles_lands_after_it(tmp_path, monkeypatch, capsys):
+    from lfjax import run as lfrun
+    from lfjax.config import make_config, parse_overrides
+    from lfjax.drivers import driver
+
+    real = driver.initial
+
+    def initial_interrupted(s):
+        os.kill(os.getpid(), signal.SIGTERM)  # as kill -TERM would, while it compiles
+        return real(s)
+
+    monkeypatch.setattr(driver, "initial", initial_interrupted)
+    handlers = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
+    out = tmp_path / "run"
+    try:
+        lfrun.graceful_stop_signals()
+        with pytest.raises(KeyboardInterrupt):
+            lfrun.run(make_config(parse_overrides(RUN)), out)
+    finally:
+        signal.signal(signal.SIGINT, handlers[0])
+        signal.signal(signal.SIGTERM, handlers[1])
+    err = capsys.readouterr().err
+    assert f"lfjax: interrupted before the first chunk; nothing trained, {out} left as it was" in err
+    assert list(out.iterdir()) == []

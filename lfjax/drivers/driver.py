@@ -403,23 +403,27 @@ def drive(s: Setup, carry: Carry, hooks: Hooks | None = None) -> Carry:
         if hooks.evals is not None and hooks.evals.due(s, carry.chunk):  # resumed where one was stopped
             hooks.evals.run(s, carry)
         while carry.chunk < shape.num_chunks:
-            # `carry.state` is donated: from this call on only its result exists, so an
-            # interrupt is held until the call has returned it (then raised here)
+            # `carry.state` is donated: from the chunk's call on only its result exists,
+            # and the rows, checkpoint and evaluation after it wait on (or compile) device
+            # work; an interrupt is held through all of it and raised once the iteration
+            # is done, never inside jax (there it has left a data-sharded run's process to
+            # crash at exit with nothing saved)
             with interrupts_held():
                 carry, pending = step(s, carry)
-            m = sharding.local(s.layout, pending)
-            if hooks.guard is not None and carry.chunk > shape.warmup_chunks:
-                hooks.guard(m, sharding.local(s.layout, carry.state.params), carry.chunk * shape.chunk_steps, labels)
-            if hooks.rows is not None:
-                hooks.rows.write(m, labels)
-            written, pending = carry.chunk, None
-            ck = hooks.checkpoints
-            if ck is not None and ck.every and carry.chunk % ck.every == 0 and carry.chunk < shape.num_chunks:
-                save_checkpoint(s.cfg, ck.pdir, to_host(s.layout, carry.state), carry.chunk)
-            if hooks.evals is not None and hooks.evals.due(s, carry.chunk):
-                hooks.evals.run(s, carry)
-            if hooks.progress is not None:
-                hooks.progress.update(m)
+                m = sharding.local(s.layout, pending)
+                if hooks.guard is not None and carry.chunk > shape.warmup_chunks:
+                    params = sharding.local(s.layout, carry.state.params)
+                    hooks.guard(m, params, carry.chunk * shape.chunk_steps, labels)
+                if hooks.rows is not None:
+                    hooks.rows.write(m, labels)
+                written, pending = carry.chunk, None
+                ck = hooks.checkpoints
+                if ck is not None and ck.every and carry.chunk % ck.every == 0 and carry.chunk < shape.num_chunks:
+                    save_checkpoint(s.cfg, ck.pdir, to_host(s.layout, carry.state), carry.chunk)
+                if hooks.evals is not None and hooks.evals.due(s, carry.chunk):
+                    hooks.evals.run(s, carry)
+                if hooks.progress is not None:
+                    hooks.progress.update(m)
     except KeyboardInterrupt:
         _interrupted(s, carry, written, pending, hooks)
         raise
