@@ -231,8 +231,8 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"experiments: {spec.name} diverged: {e}", file=sys.stderr, flush=True)
                 rc = 3
     except KeyboardInterrupt:
-        limit = f"time_limit={argv_value(argv, 'time_limit')}"
-        why = f"{limit} reached" if timed_out and timed_out.is_set() else "interrupted"
+        timed = timed_out is not None and timed_out.is_set()
+        why = f"time_limit={argv_value(argv, 'time_limit')} reached" if timed else "interrupted"
         print(f"experiments: {why}; rerun the same command to continue", file=sys.stderr)
         rc = 130
     except (ExperimentError, ConfigError) as e:
