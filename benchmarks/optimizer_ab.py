@@ -53,7 +53,7 @@ def fused_step(cfg):
         new_p, new_s = [], []
         for p, state, g in zip(params, states, grads, strict=True):
             adam = state[-1]  # (clip's empty state, adam's) or (adam's,)
-            norm = optax.global_norm(g)
+            norm = optax.tree.norm(g)
             scale = jnp.where(norm < clip, 1.0, clip / norm) if clip > 0 else 1.0
             count = optax.safe_increment(adam.count)
             c1, c2 = 1 - b1**count, 1 - b2**count
