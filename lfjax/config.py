@@ -509,6 +509,13 @@ def parse_duration(key: str, text: str) -> float:
     return seconds
 
 
+def split_time_limit(args: list[str]) -> tuple[list[str], str | None]:
+    """``lfjax.train``'s ``time_limit=`` apart from the run's keys: it bounds this sitting,
+    not the run (a resumed run may have another, or none), so it is not part of the config."""
+    limits = [a.split("=", 1)[1] for a in args if a.startswith("time_limit=")]
+    return [a for a in args if not a.startswith("time_limit=")], (limits[-1] if limits else None)
+
+
 def wants_help(args: list[str]) -> bool:
     """Whether a command line asks for its usage (``-h``, ``--help`` or ``help`` anywhere)."""
     return any(a in HELP_FLAGS for a in args)

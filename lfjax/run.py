@@ -25,7 +25,16 @@ import numpy as np
 
 from lfjax.agents import make_agent
 from lfjax.agents.accounting import accounting, lf_accounting
-from lfjax.config import Config, ConfigError, make_config, parse_duration, parse_overrides, run_shape, wants_help
+from lfjax.config import (
+    Config,
+    ConfigError,
+    make_config,
+    parse_duration,
+    parse_overrides,
+    run_shape,
+    split_time_limit,
+    wants_help,
+)
 from lfjax.drivers import driver
 from lfjax.drivers.driver import check_finite
 from lfjax.drivers.sharding import initialize_from_env, resolve_data_shards
@@ -349,13 +358,6 @@ def graceful_stop_signals() -> None:
 
     signal.signal(signal.SIGINT, signal.default_int_handler)
     signal.signal(signal.SIGTERM, stop)
-
-
-def split_time_limit(argv: list[str]) -> tuple[list[str], str | None]:
-    """``time_limit=`` apart from the run's keys: it bounds this sitting, not the run
-    (a resumed run may have another, or none), so it is not part of the config."""
-    limits = [a.split("=", 1)[1] for a in argv if a.startswith("time_limit=")]
-    return [a for a in argv if not a.startswith("time_limit=")], (limits[-1] if limits else None)
 
 
 def run_cli(argv: list[str]) -> int:

@@ -225,6 +225,8 @@ def test_a_time_limit_ends_the_sitting_cleanly_wherever_it_lands(tmp_path, run):
     res = run_cli(*run, f"out={out}", "checkpoint_every=4000", "time_limit=1s")
     assert res.returncode == 130, (res.returncode, res.stderr)
     assert f"lfjax: time_limit=1s reached; continue with resume={out}" in res.stderr
+    if run is ONE_SEED and (os.cpu_count() or 1) > 1:  # the bound changes nothing of the run: still 2 shards
+        assert "data_shards=2" in res.stdout, res.stdout
     assert "Traceback" not in res.stderr and "Fatal" not in res.stderr
     if "interrupted before the first chunk" in res.stderr:
         assert not (out / "config.json").exists()  # nothing to resume: the same command starts afresh

@@ -25,7 +25,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from lfjax.config import AUTO, DATA_AXIS, make_config, parse_overrides
+from lfjax.config import AUTO, DATA_AXIS, make_config, parse_overrides, split_time_limit
 from lfjax.errors import ConfigError
 from lfjax.hyper import num_runs
 
@@ -81,7 +81,7 @@ def split_cpu_for_data_shards(argv: list[str]) -> None:
     from its config.json): ``N x devices`` XLA devices, before the backend starts.
     Anything it cannot read is left to the CLI's own parsing, which names what is wrong."""
     try:
-        over = parse_overrides(argv)
+        over = parse_overrides(split_time_limit(argv)[0])  # the sitting's bound is not the run's
         if over.get("resume"):
             over = json.loads((Path(over["resume"]) / "config.json").read_text())
         else:
