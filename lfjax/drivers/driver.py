@@ -401,7 +401,8 @@ def drive(s: Setup, carry: Carry, hooks: Hooks | None = None) -> Carry:
     pending = None  # metrics of the chunk `carry` has just finished, not yet written
     try:
         if hooks.evals is not None and hooks.evals.due(s, carry.chunk):  # resumed where one was stopped
-            hooks.evals.run(s, carry)
+            with interrupts_held():  # it compiles, as the evaluations in the loop do
+                hooks.evals.run(s, carry)
         while carry.chunk < shape.num_chunks:
             # `carry.state` is donated: from the chunk's call on only its result exists,
             # and the rows, checkpoint and evaluation after it wait on (or compile) device
