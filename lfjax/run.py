@@ -282,15 +282,25 @@ def run(cfg: Config, out: Path, resume: bool = False) -> dict:
     carry = driver.drive(s, carry, hooks)
     along = hooks.evals.seconds if hooks.evals is not None else 0.0
     train_seconds = time.time() - t_train - along
-    host = driver.finish(s, hooks.checkpoints, carry)
-    t_eval = time.time()
-    ev = driver.evaluate(s, carry)
-    eval_seconds = time.time() - t_eval
-    if hooks.evals is not None:  # the curve ends at the final evaluation
-        hooks.evals.writer.write(s.trainer.shape.total_steps, ev, s.labels)
-    summary = summarize(s, pdir, ev, host, start, Times(t_start, train_seconds, eval_seconds, along))
-    atomic_write_text(pdir / "summary.json", json.dumps(summary, indent=2))
-    print(result_line(cfg, summary, pdir), flush=True)
+    try:
+        # the final evaluation compiles (and on a data-sharded run an interrupt inside jax
+        # has crashed the process): a run trained to its end is summarised before it stops
+        with driver.interrupts_held():
+            host = driver.finish(s, hooks.checkpoints, carry)
+            t_eval = time.time()
+            ev = driver.evaluate(s, carry)
+            eval_seconds = time.time() - t_eval
+            if hooks.evals is not None:  # the curve ends at the final evaluation
+                hooks.evals.writer.write(s.trainer.shape.total_steps, ev, s.labels)
+            summary = summarize(s, pdir, ev, host, start, Times(t_start, train_seconds, eval_seconds, along))
+            atomic_write_text(pdir / "summary.json", json.dumps(summary, indent=2))
+            print(result_line(cfg, summary, pdir), flush=True)
+    except KeyboardInterrupt:
+        print(
+            f"lfjax: interrupted after the final evaluation; the run is finished, its summary is in {pdir}",
+            file=sys.stderr,
+        )
+        raise
     if jax.process_count() > 1:
         summary = _finish_multiprocess(out)
     return summary

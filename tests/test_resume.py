@@ -260,3 +260,32 @@ def test_an_interrupt_while_the_first_state_compiles_lands_after_it(tmp_path, mo
     err = capsys.readouterr().err
     assert f"lfjax: interrupted before the first chunk; nothing trained, {out} left as it was" in err
     assert list(out.iterdir()) == []
+
+
+def test_an_interrupt_in_the_final_evaluation_lands_after_the_summary(tmp_path, monkeypatch, capsys):
+    import json
+
+    from lfjax import run as lfrun
+    from lfjax.config import make_config, parse_overrides
+    from lfjax.drivers import driver
+
+    real = driver.evaluate
+
+    def evaluate_interrupted(*args, **kwargs):
+        os.kill(os.getpid(), signal.SIGTERM)  # as kill -TERM would, while it compiles
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(driver, "evaluate", evaluate_interrupted)
+    handlers = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
+    out = tmp_path / "run"
+    try:
+        lfrun.graceful_stop_signals()
+        with pytest.raises(KeyboardInterrupt):
+            lfrun.run(make_config(parse_overrides(RUN)), out)
+    finally:
+        signal.signal(signal.SIGINT, handlers[0])
+        signal.signal(signal.SIGTERM, handlers[1])
+    err = capsys.readouterr().err
+    assert "lfjax: interrupted after the final evaluation; the run is finished" in err
+    summary = json.loads((out / "summary.json").read_text())
+    assert len(summary["final_return"]) == make_config(parse_overrides(RUN)).num_seeds
