@@ -236,20 +236,21 @@ def test_a_time_limit_ends_the_sitting_cleanly_wherever_it_lands(tmp_path, run):
         assert run_cli(f"resume={out}", "progress=false").returncode == 0
 
 
-def test_an_interrupt_while_the_first_state_compiles_lands_after_it(tmp_path, monkeypatch, capsys):
+def _run_interrupted_in(monkeypatch, name: str, out) -> None:
+    """``lfjax.run.run`` of RUN with a SIGTERM sent as ``driver.<name>`` starts (as kill -TERM
+    would, while it compiles); checks that it ends in KeyboardInterrupt, handlers restored."""
     from lfjax import run as lfrun
     from lfjax.config import make_config, parse_overrides
     from lfjax.drivers import driver
 
-    real = driver.initial
+    real = getattr(driver, name)
 
-    def initial_interrupted(s):
-        os.kill(os.getpid(), signal.SIGTERM)  # as kill -TERM would, while it compiles
-        return real(s)
+    def interrupted(*args, **kwargs):
+        os.kill(os.getpid(), signal.SIGTERM)
+        return real(*args, **kwargs)
 
-    monkeypatch.setattr(driver, "initial", initial_interrupted)
+    monkeypatch.setattr(driver, name, interrupted)
     handlers = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
-    out = tmp_path / "run"
     try:
         lfrun.graceful_stop_signals()
         with pytest.raises(KeyboardInterrupt):
@@ -257,6 +258,11 @@ def test_an_interrupt_while_the_first_state_compiles_lands_after_it(tmp_path, mo
     finally:
         signal.signal(signal.SIGINT, handlers[0])
         signal.signal(signal.SIGTERM, handlers[1])
+
+
+def test_an_interrupt_while_the_first_state_compiles_lands_after_it(tmp_path, monkeypatch, capsys):
+    out = tmp_path / "run"
+    _run_interrupted_in(monkeypatch, "initial", out)
     err = capsys.readouterr().err
     assert f"lfjax: interrupted before the first chunk; nothing trained, {out} left as it was" in err
     assert list(out.iterdir()) == []
@@ -265,26 +271,10 @@ def test_an_interrupt_while_the_first_state_compiles_lands_after_it(tmp_path, mo
 def test_an_interrupt_in_the_final_evaluation_lands_after_the_summary(tmp_path, monkeypatch, capsys):
     import json
 
-    from lfjax import run as lfrun
     from lfjax.config import make_config, parse_overrides
-    from lfjax.drivers import driver
 
-    real = driver.evaluate
-
-    def evaluate_interrupted(*args, **kwargs):
-        os.kill(os.getpid(), signal.SIGTERM)  # as kill -TERM would, while it compiles
-        return real(*args, **kwargs)
-
-    monkeypatch.setattr(driver, "evaluate", evaluate_interrupted)
-    handlers = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
     out = tmp_path / "run"
-    try:
-        lfrun.graceful_stop_signals()
-        with pytest.raises(KeyboardInterrupt):
-            lfrun.run(make_config(parse_overrides(RUN)), out)
-    finally:
-        signal.signal(signal.SIGINT, handlers[0])
-        signal.signal(signal.SIGTERM, handlers[1])
+    _run_interrupted_in(monkeypatch, "evaluate", out)
     err = capsys.readouterr().err
     assert "lfjax: interrupted after the final evaluation; the run is finished" in err
     summary = json.loads((out / "summary.json").read_text())
