@@ -136,6 +136,9 @@ class Experiment:
     min_seeds: int = 0
     # evaluations along each run (``eval_every`` = steps / eval_points; evals.csv), 0: none
     eval_points: int = 0
+    # the experiment whose runs of the same game and agent (on the other learner) the
+    # report sets beside this one's, with each one's wall: "": none
+    beside: str = ""
 
     @property
     def learner(self) -> str:
@@ -176,6 +179,7 @@ EXPERIMENTS = {
         " no replay, no target network) on the five games x {lf, ad, the matched MLP}, at PQN's 10M steps. The"
         " paper's columns are its replay AD and DQN at their full 5M steps (the replay-free learner's target);"
         " gymnax PPO at 10M beside them",
+        beside="minatar",
     ),
     "pqn-classic": Experiment(
         "pqn-classic",
@@ -183,6 +187,7 @@ EXPERIMENTS = {
         ("lf-pqn", "ad-pqn", "dqn-pqn"),
         "The replay-free learner on classic control (PQN's CartPole settings: 32 envs x 64 steps, 500k steps)"
         " x {lf, ad, the matched MLP}; the paper's columns are its replay curves at 1M steps",
+        beside="classic",
     ),
     "numpy-minatar": Experiment(
         "numpy-minatar",

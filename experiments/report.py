@@ -22,6 +22,7 @@ from experiments.definitions import (
     EXPERIMENTS,
     MINATAR_GAMES,
     NUMPY_SUFFIX,
+    VARIANTS,
     RunSpec,
     base_game,
     run_dir,
@@ -342,6 +343,45 @@ def experiment_section(root: Path, name: str, budget: str, figures: list[str]) -
     return lines + [""]
 
 
+def _finished(rec: RunRecord | None) -> bool:
+    return rec is not None and rec.done and not rec.diverged
+
+
+def beside_section(root: Path, name: str, budget: str, runs: dict) -> list[str]:
+    """Each finished run of experiment ``name`` beside the finished run of the same game and
+    agent in its ``beside`` experiment (the other learner): each one's budget, return and wall."""
+    exp = EXPERIMENTS[name]
+    other = EXPERIMENTS[exp.beside]
+    theirs = load_experiment(root, other.name, budget)
+    rows = []
+    for g in (g for g in exp.games if g in other.games):
+        for v in exp.variants:
+            want = {k: x for k, x in VARIANTS[v].items() if k != "learner"}
+            match = [r for r in other.variants if VARIANTS[r] == want]
+            ours, their = runs.get((g, v)), theirs.get((g, match[0])) if match else None
+            if not (_finished(ours) and _finished(their)):
+                continue
+            cells = []
+            for rec in (their, ours):
+                cells += [f"{rec.summary['total_steps'] // 1000:,}k", _cell(rec), _minutes(rec.wall_seconds)]
+            rows.append(f"| {_title(g)} | {want['agent']} | " + " | ".join(cells) + " |")
+    if not rows:
+        return []
+    a, b = other.learner, exp.learner
+    return [
+        f"Beside the {a} learner (experiment `{other.name}`, the same games and agents, budget `{budget}`): "
+        f"each learner at its own budget, train / eval (mean ± SE over seeds), and the wall of all its sittings. "
+        "The walls come from different sittings and loads (most runs shared the 2 cores with another); "
+        "speeds measured side by side in one sitting are in `benchmarks/PQN.md`.",
+        "",
+        f"| game | agent | {a}: env steps | {a}: train / eval | {a}: wall | {b}: env steps | {b}: train / eval "
+        f"| {b}: wall |",
+        "|---|---|---|---|---|---|---|---|",
+        *rows,
+        "",
+    ]
+
+
 # The ablations' claims (the paper's, section 5): (claim, what it compares, the ablated variant)
 CLAIMS = (
     ("forward connections carry what the lower cells need", "full vs forward connections off", "-nofwd"),
@@ -545,6 +585,8 @@ def write_report(root: Path = DEFAULT_ROOT, md_path: Path | None = None) -> Path
                 body += claims_section(runs, exp.games)
             if name == "context":
                 body += context_section(runs, exp.games)
+            if exp.beside:
+                body += beside_section(root, name, budget, runs)
             if name == "numpy-minatar":
                 body += numpy_section(runs, exp.games, speed=latest_host_env())
     if len(body) == 6:  # the header only: no experiment has a run yet

@@ -332,6 +332,18 @@ def test_pqn_experiment_runs_at_pqns_budget_beside_the_papers_full_budget(tiny_r
     assert "| game | steps | lf-pqn | ad-pqn | dqn-pqn | paper AD (full budget) | paper DQN (full budget) |" in lines
     assert next(x for x in lines if x.startswith("| CartPole | 3k |")).endswith("| ~500 | - |")
     assert "| 450: " in next(x for x in lines if x.startswith("| cartpole-lf-pqn |"))
+    # beside it, the replay learner's run of the same game and agent; none yet: no table
+    assert (
+        report.beside_section(tmp_path, "pqn-classic", "tiny", report.load_experiment(tmp_path, "pqn-classic", "tiny"))
+        == []
+    )
+    shutil.copytree(src, exprun.run_dir(tmp_path, RunSpec("cartpole", "lf", "tiny")))
+    beside = report.beside_section(
+        tmp_path, "pqn-classic", "tiny", report.load_experiment(tmp_path, "pqn-classic", "tiny")
+    )
+    assert beside[0].startswith("Beside the replay learner (experiment `classic`")
+    (row,) = [x for x in beside if x.startswith("| CartPole |")]  # lf only: ad and dqn have no pqn run
+    assert row.startswith("| CartPole | lf | ") and row.count(" / ") == 2  # train / eval of each learner
 
 
 def test_train_return_of_a_run_without_it_comes_from_its_metrics(tmp_path):
