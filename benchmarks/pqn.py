@@ -7,8 +7,10 @@ Rows, each the median env steps/s of train chunks timed in interleaved rounds
 (:func:`benchmarks.timing.bench_train_rounds`): ``learner=pqn`` for lf,
 ad and the matched MLP (dqn) at PQN's settings, the same with **one** update
 per rollout (so: the acting, the rollout's targets and almost no updates,
-the speed "without the updates"), and the replay learner's cpu preset for lf
-and dqn beside them. Writes ``benchmarks/results/<date>-<host>-pqn.json`` and
+the speed "without the updates"), and the replay learner's cpu preset for lf,
+ad and dqn beside them. Each row also gives the time its learner's experiment
+budget (``experiments.definitions.BUDGETS["cpu"]``: 10M steps for pqn on MinAtar,
+1M for the replay learner) takes at that speed, one seed. Writes ``benchmarks/results/<date>-<host>-pqn.json`` and
 ``benchmarks/PQN.md`` (``--out DIR`` to write elsewhere).
 """
 
@@ -24,6 +26,7 @@ from pathlib import Path
 import jax
 
 from benchmarks.timing import bench_train_rounds
+from experiments.definitions import BUDGETS
 from lfjax.config import make_config
 
 # PQN's settings, one update per rollout: what the learner costs without its updates
@@ -39,7 +42,7 @@ def configs(env: str, quick: bool) -> list[tuple[str, object]]:
         rows.append((f"pqn {agent}", make_config(base)))
         rows.append((f"pqn {agent}, 1 update per rollout", make_config(dict(base, **ONE_UPDATE))))
     replay_tiny = dict(layers=(16, 8), total_steps=4000, learning_starts=1000, log_interval=1000) if quick else {}
-    for agent in ("lf",) if quick else ("lf", "dqn"):
+    for agent in ("lf",) if quick else ("lf", "ad", "dqn"):
         cfg = make_config(agent=agent, env=env, progress=False, **replay_tiny)
         rows.append((f"replay {agent} (cpu preset)", cfg if quick else make_config(cfg.to_dict(), log_interval=8_000)))
     return rows
@@ -81,20 +84,22 @@ def render_md(res: dict, json_name: str) -> str:
         f"{m['date']}. Raw figures: `results/{json_name}`. Env steps per second of train chunks (all envs of"
         " one seed), median of interleaved rounds; compile and warm-up apart.",
         "",
-        "| env | row | envs | layers | env steps/s | 10M steps at this speed |",
-        "|---|---|---|---|---|---|",
+        "| env | row | envs | layers | env steps/s | 10M steps at this speed | its experiments' budget at this speed |",
+        "|---|---|---|---|---|---|---|",
     ]
     for r in res["rows"]:
         sps = r["env_steps_per_s"]
+        budget = BUDGETS["cpu"].steps_for(r["env"], r["learner"])
         lines.append(
-            f"| {r['env']} | {r['label']} | {r['num_envs']} | {r['layers']} | {sps:,.0f} | {1e7 / sps / 60:.1f} min |"
+            f"| {r['env']} | {r['label']} | {r['num_envs']} | {r['layers']} | {sps:,.0f} | {1e7 / sps / 60:.1f} min "
+            f"| {budget / 1e6:g}M steps: {budget / sps / 60:.1f} min |"
         )
     by = {(r["env"], r["label"]): r["env_steps_per_s"] for r in res["rows"]}
     lines += ["", "Ratios in this sitting:", ""]
     for env in sorted({r["env"] for r in res["rows"]}):
         for agent in ("lf", "ad"):
             full, dqn = by.get((env, f"pqn {agent}")), by.get((env, "pqn dqn"))
-            replay = by.get((env, f"replay {agent} (cpu preset)")) if agent == "lf" else None
+            replay = by.get((env, f"replay {agent} (cpu preset)"))
             if full and dqn:
                 lines.append(f"- {env}: pqn {agent} / pqn dqn (backprop, matched MLP): {full / dqn:.2f}x")
             if full and replay:

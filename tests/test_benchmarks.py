@@ -128,25 +128,37 @@ def test_pqn_benchmark_rows_and_ratios():
 
     labelled = configs("breakout", quick=False)
     labels = [label for label, _ in labelled]
-    assert labels[:2] == ["pqn lf", "pqn lf, 1 update per rollout"] and "replay dqn (cpu preset)" in labels
+    assert labels[:2] == ["pqn lf", "pqn lf, 1 update per rollout"]
+    assert {"replay lf (cpu preset)", "replay ad (cpu preset)", "replay dqn (cpu preset)"} <= set(labels)
     cfg = dict(labelled)
     assert (cfg["pqn ad"].num_envs, cfg["pqn ad"].rollout_steps, cfg["pqn ad"].num_epochs) == (128, 32, 2)
     one = cfg["pqn dqn, 1 update per rollout"]
     assert (one.learner, one.num_epochs * one.num_minibatches) == ("pqn", 1)
     assert cfg["replay lf (cpu preset)"].learner == "replay"
 
-    def row(label, sps):
-        return dict(env="breakout", label=label, num_envs=128, layers=[128, 64, 64], env_steps_per_s=sps)
+    def row(label, sps, learner="pqn"):
+        return dict(
+            env="breakout", label=label, learner=learner, num_envs=128, layers=[128, 64, 64], env_steps_per_s=sps
+        )
 
     res = dict(
         meta=dict(host="h", cpu_count=2, device="cpu", jax="x", date="d", quick=False),
-        rows=[row("pqn lf", 20_000.0), row("pqn dqn", 25_000.0), row("replay lf (cpu preset)", 2_000.0)],
+        rows=[
+            row("pqn lf", 20_000.0),
+            row("pqn ad", 10_000.0),
+            row("pqn dqn", 25_000.0),
+            row("replay lf (cpu preset)", 2_000.0, "replay"),
+            row("replay ad (cpu preset)", 500.0, "replay"),
+        ],
     )
     md = render_md(res, "r.json")
-    assert "| breakout | pqn lf | 128 | [128, 64, 64] | 20,000 | 8.3 min |" in md
+    # each learner's experiment budget at its speed: 10M for pqn, 1M for the replay learner
+    assert "| breakout | pqn lf | 128 | [128, 64, 64] | 20,000 | 8.3 min | 10M steps: 8.3 min |" in md
+    assert "| replay lf (cpu preset) | 128 | [128, 64, 64] | 2,000 | 83.3 min | 1M steps: 8.3 min |" in md
     assert (
         "pqn lf / pqn dqn (backprop, matched MLP): 0.80x" in md
         and "pqn lf / replay lf, env steps per second: 10.0x" in md
+        and "pqn ad / replay ad, env steps per second: 20.0x" in md
     )
 
 
