@@ -343,10 +343,6 @@ def experiment_section(root: Path, name: str, budget: str, figures: list[str]) -
     return lines + [""]
 
 
-def _finished(rec: RunRecord | None) -> bool:
-    return rec is not None and rec.done and not rec.diverged
-
-
 def beside_section(root: Path, name: str, budget: str, runs: dict) -> list[str]:
     """Each finished run of experiment ``name`` beside the finished run of the same game and
     agent in its ``beside`` experiment (the other learner): each one's budget, return and wall."""
@@ -359,7 +355,7 @@ def beside_section(root: Path, name: str, budget: str, runs: dict) -> list[str]:
             want = {k: x for k, x in VARIANTS[v].items() if k != "learner"}
             match = [r for r in other.variants if VARIANTS[r] == want]
             ours, their = runs.get((g, v)), theirs.get((g, match[0])) if match else None
-            if not (_finished(ours) and _finished(their)):
+            if not (ours and ours.done and their and their.done):  # a diverged run has no summary
                 continue
             cells = []
             for rec in (their, ours):
