@@ -253,10 +253,16 @@ def result_line(cfg: Config, summary: dict, pdir: Path) -> str:
     )
 
 
+class StoppedFinished(KeyboardInterrupt):
+    """A stop that landed after the run had trained to its end and written its summary:
+    a driver of several runs still stops there, but this run has nothing to resume."""
+
+
 def run(cfg: Config, out: Path, resume: bool = False) -> dict:
     """Train ``cfg``'s runs into ``out`` (from its checkpoint if ``resume``); the summary.
 
-    Raises KeyboardInterrupt after leaving a checkpoint, and :class:`Diverged`
+    Raises KeyboardInterrupt after leaving a checkpoint (:class:`StoppedFinished`
+    when the run had finished), and :class:`Diverged`
     after keeping the metrics so far and the last good checkpoint.
     """
     t_start = time.time()
@@ -300,9 +306,17 @@ def run(cfg: Config, out: Path, resume: bool = False) -> dict:
             f"lfjax: interrupted after the final evaluation; the run is finished, its summary is in {pdir}",
             file=sys.stderr,
         )
-        raise
+        raise StoppedFinished from None
     if jax.process_count() > 1:
-        summary = _finish_multiprocess(out)
+        try:
+            summary = _finish_multiprocess(out)
+        except KeyboardInterrupt:
+            print(
+                f"lfjax: interrupted waiting for the other processes; this one's runs are finished in {pdir}; "
+                f"once all are: python -m lfjax.merge {out}",
+                file=sys.stderr,
+            )
+            raise StoppedFinished from None
     return summary
 
 
@@ -398,6 +412,8 @@ def run_cli(argv: list[str]) -> int:
     timed_out = stop_after(seconds) if seconds else None
     try:
         run(cfg, out, resume=bool(cfg.resume))
+    except StoppedFinished:  # finished and summarised: the command did all it was asked
+        return 0
     except KeyboardInterrupt:
         if timed_out is not None and timed_out.is_set():
             print(f"lfjax: time_limit={limit} reached; continue with resume={out}", file=sys.stderr)

@@ -236,11 +236,9 @@ def test_a_time_limit_ends_the_sitting_cleanly_wherever_it_lands(tmp_path, run):
         assert run_cli(f"resume={out}", "progress=false").returncode == 0
 
 
-def _run_interrupted_in(monkeypatch, name: str, out) -> None:
-    """``lfjax.run.run`` of RUN with a SIGTERM sent as ``driver.<name>`` starts (as kill -TERM
-    would, while it compiles); checks that it ends in KeyboardInterrupt, handlers restored."""
-    from lfjax import run as lfrun
-    from lfjax.config import make_config, parse_overrides
+def _sigterm_in(monkeypatch, name: str, call):
+    """``call()`` with a SIGTERM sent as ``driver.<name>`` starts (as kill -TERM would, while
+    it compiles); what it returns, the signal handlers restored after it."""
     from lfjax.drivers import driver
 
     real = getattr(driver, name)
@@ -252,30 +250,40 @@ def _run_interrupted_in(monkeypatch, name: str, out) -> None:
     monkeypatch.setattr(driver, name, interrupted)
     handlers = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
     try:
-        lfrun.graceful_stop_signals()
-        with pytest.raises(KeyboardInterrupt):
-            lfrun.run(make_config(parse_overrides(RUN)), out)
+        return call()
     finally:
         signal.signal(signal.SIGINT, handlers[0])
         signal.signal(signal.SIGTERM, handlers[1])
 
 
 def test_an_interrupt_while_the_first_state_compiles_lands_after_it(tmp_path, monkeypatch, capsys):
+    from lfjax import run as lfrun
+    from lfjax.config import make_config, parse_overrides
+
+    def run():
+        lfrun.graceful_stop_signals()
+        lfrun.run(make_config(parse_overrides(RUN)), out)
+
     out = tmp_path / "run"
-    _run_interrupted_in(monkeypatch, "initial", out)
+    with pytest.raises(KeyboardInterrupt) as stopped:
+        _sigterm_in(monkeypatch, "initial", run)
+    assert not isinstance(stopped.value, lfrun.StoppedFinished)  # a driver of several runs redoes this one
     err = capsys.readouterr().err
     assert f"lfjax: interrupted before the first chunk; nothing trained, {out} left as it was" in err
     assert list(out.iterdir()) == []
 
 
 def test_an_interrupt_in_the_final_evaluation_lands_after_the_summary(tmp_path, monkeypatch, capsys):
+    """The run is finished: the command exits 0 and says nothing of resuming it."""
     import json
 
+    from lfjax import run as lfrun
     from lfjax.config import make_config, parse_overrides
 
     out = tmp_path / "run"
-    _run_interrupted_in(monkeypatch, "evaluate", out)
+    assert _sigterm_in(monkeypatch, "evaluate", lambda: lfrun.run_cli([*RUN, f"out={out}"])) == 0
     err = capsys.readouterr().err
     assert "lfjax: interrupted after the final evaluation; the run is finished" in err
+    assert "resume=" not in err
     summary = json.loads((out / "summary.json").read_text())
     assert len(summary["final_return"]) == make_config(parse_overrides(RUN)).num_seeds
