@@ -53,6 +53,11 @@ VARIANTS: dict[str, dict] = {
     "lf-pqn": dict(agent="lf", learner="pqn"),
     "ad-pqn": dict(agent="ad", learner="pqn"),
     "dqn-pqn": dict(agent="dqn", learner="pqn"),
+    # the ablations on the replay-free learner, where the full LF learns Asterix and Seaquest in 10M steps
+    "lf-pqn-nofwd": dict(agent="lf", learner="pqn", forward_connections=False),
+    "ad-pqn-nofwd": dict(agent="ad", learner="pqn", forward_connections=False),
+    "lf-pqn-single": dict(agent="lf", learner="pqn", single_cell=True),
+    "ad-pqn-single": dict(agent="ad", learner="pqn", single_cell=True),
 }
 
 
@@ -139,6 +144,10 @@ class Experiment:
     # the experiment whose runs of the same game and agent (on the other learner) the
     # report sets beside this one's, with each one's wall: "": none
     beside: str = ""
+    # the full variants whose heads the per-cell figures draw (the first: the per-cell figure's)
+    heads: tuple[str, ...] = ("lf", "ad")
+    # judge the paper's claims: each of ``heads`` against its ``-nofwd`` and ``-single``
+    claims: bool = False
 
     @property
     def learner(self) -> str:
@@ -164,6 +173,20 @@ EXPERIMENTS = {
         per_cell_games=("seaquest", "asterix"),
         min_seeds=5,  # the fidelity issue's 3 cannot tell these differences from noise
         eval_points=5,
+        claims=True,
+    ),
+    "ablations-pqn": Experiment(
+        "ablations-pqn",
+        ("seaquest", "asterix"),
+        ("lf-pqn", "lf-pqn-nofwd", "lf-pqn-single", "ad-pqn", "ad-pqn-nofwd", "ad-pqn-single"),
+        "The ablations on the replay-free learner at its 10M steps: at the cpu budget's 1M replay steps the full"
+        " LF is still at ~1 on both games (nothing for an ablation to lose), on PQN's 10M it learns them;"
+        " every head evaluated at 5 points along each run",
+        per_cell_games=("seaquest", "asterix"),
+        min_seeds=5,
+        eval_points=5,
+        heads=("lf-pqn", "ad-pqn"),
+        claims=True,
     ),
     "classic": Experiment(
         "classic",

@@ -385,7 +385,7 @@ CLAIMS = (
 )
 
 
-def claims_section(runs: dict, games) -> list[str]:
+def claims_section(runs: dict, games, agents=("lf", "ad")) -> list[str]:
     """Each claim of the ablations as a verdict per (game, agent): the difference of
     mean training returns (full minus ablated; for the upper cells, top cell minus
     bottom cell of the full run's final evaluation, paired by seed) with a 95%
@@ -400,7 +400,7 @@ def claims_section(runs: dict, games) -> list[str]:
     ]
     waiting = []
     for g in games:
-        for agent in ("lf", "ad"):
+        for agent in agents:
             full = runs.get((g, agent))
             for claim, what, suffix in CLAIMS:
                 other = runs.get((g, agent + suffix))
@@ -569,16 +569,17 @@ def write_report(root: Path = DEFAULT_ROOT, md_path: Path | None = None) -> Path
                 figs.append(os.path.relpath(png, md_path.parent))
             if exp.per_cell_games:
                 pc = root / f"{name}-{budget}-per-cell.png"
-                if plot_per_cell(runs, exp.per_cell_games, "lf", pc, "LF: each cell alone and means of cells 0..i"):
+                what = f"{exp.heads[0]}: each cell alone and means of cells 0..i"
+                if plot_per_cell(runs, exp.per_cell_games, exp.heads[0], pc, what):
                     figs.append(os.path.relpath(pc, md_path.parent))
-            for v in ("lf", "ad") if exp.eval_points else ():
+            for v in exp.heads if exp.eval_points else ():
                 pa = root / f"{name}-{budget}-heads-{v}.png"
                 what = f"{v}: every head along the run (each cell alone, means of cells 0..i)"
                 if plot_heads_along(runs, exp.per_cell_games, v, pa, what):
                     figs.append(os.path.relpath(pa, md_path.parent))
             body += experiment_section(root, name, budget, figs)
-            if name == "ablations":
-                body += claims_section(runs, exp.games)
+            if exp.claims:
+                body += claims_section(runs, exp.games, exp.heads)
             if name == "context":
                 body += context_section(runs, exp.games)
             if exp.beside:

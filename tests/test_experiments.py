@@ -96,11 +96,18 @@ def test_definitions_cover_the_paper_grid():
     over = run_overrides(abl[("seaquest", "lf")])
     assert (over["num_seeds"], over["eval_every"]) == (5, 200_000)
     assert runs_of("ablations", "paper")[0].name == "seaquest-lf"  # 10 seeds already: shared with minatar
+    # the same ablations on the replay-free learner: its 10M steps, 5 seeds, 5 evaluations
+    pqn = {(s.game, s.variant): s for s in runs_of("ablations-pqn", "cpu")}
+    assert len(pqn) == 12 and pqn[("asterix", "ad-pqn-nofwd")].name == "asterix-ad-pqn-nofwd-5seeds"
+    over = run_overrides(pqn[("asterix", "ad-pqn-nofwd")])
+    assert (over["learner"], over["forward_connections"], over["num_seeds"]) == ("pqn", False, 5)
+    assert (over["total_steps"], over["eval_every"]) == (10_000_000, 2_000_000)
     # one cell as wide as gives the stack's parameter count, to the nearest width
     for spec in (
         abl[("seaquest", "lf-single")],
         abl[("asterix", "ad-single")],
         RunSpec("asterix", "lf-single", "paper"),
+        pqn[("seaquest", "lf-pqn-single")],
     ):
         single = run_overrides(spec)
         stack = run_overrides(RunSpec(spec.game, spec.variant.replace("-single", ""), spec.budget, spec.seeds))
@@ -316,7 +323,7 @@ def test_pqn_experiment_runs_at_pqns_budget_beside_the_papers_full_budget(tiny_r
 
     # an experiment's learner is its variants' one, and each has exactly one
     assert {n: e.learner for n, e in EXPERIMENTS.items() if e.learner == "pqn"} == dict(
-        pqn="pqn", **{"pqn-classic": "pqn"}
+        pqn="pqn", **{"pqn-classic": "pqn", "ablations-pqn": "pqn"}
     )
     assert EXPERIMENTS["classic"].learner == "replay"
     assert paper.target("asterix", 10_000_000, "ad", "pqn") == 22.0  # the paper's AD at 5M
@@ -440,6 +447,11 @@ def test_claims_get_a_verdict_from_the_runs_they_compare():
     # what has not run yet is listed, not judged
     assert "Waiting for runs: depth helps, though no error crosses cells (seaquest, lf)" in md
     assert "(seaquest, ad)" in md
+    # another experiment's full variants: their own ablations (<full>-nofwd), not lf's
+    runs = {("seaquest", "lf-pqn"): full, ("seaquest", "lf-pqn-nofwd"): rec("lf-pqn-nofwd", [20.0] * 5)}
+    md = "\n".join(report.claims_section(runs, ["seaquest"], ("lf-pqn",)))
+    assert "| Seaquest | lf-pqn | 12.0 | 20.0 | -8.0 [" in md and "| not supported |" in md
+    assert "(seaquest, ad)" not in md
 
 
 def test_the_context_section_judges_burn_in_against_stored_and_says_how_old_the_stored_contexts_are():
