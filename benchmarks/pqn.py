@@ -84,14 +84,14 @@ def render_md(res: dict, json_name: str) -> str:
         f"{m['date']}. Raw figures: `results/{json_name}`. Env steps per second of train chunks (all envs of"
         " one seed), median of interleaved rounds; compile and warm-up apart.",
         "",
-        "| env | row | envs | layers | env steps/s | 10M steps at this speed | its experiments' budget at this speed |",
-        "|---|---|---|---|---|---|---|",
+        "| env | row | envs | layers | env steps/s | its experiments' budget at this speed |",
+        "|---|---|---|---|---|---|",
     ]
     for r in res["rows"]:
         sps = r["env_steps_per_s"]
         budget = BUDGETS["cpu"].steps_for(r["env"], r["learner"])
         lines.append(
-            f"| {r['env']} | {r['label']} | {r['num_envs']} | {r['layers']} | {sps:,.0f} | {1e7 / sps / 60:.1f} min "
+            f"| {r['env']} | {r['label']} | {r['num_envs']} | {r['layers']} | {sps:,.0f} "
             f"| {budget / 1e6:g}M steps: {budget / sps / 60:.1f} min |"
         )
     by = {(r["env"], r["label"]): r["env_steps_per_s"] for r in res["rows"]}

@@ -153,8 +153,8 @@ def test_pqn_benchmark_rows_and_ratios():
     )
     md = render_md(res, "r.json")
     # each learner's experiment budget at its speed: 10M for pqn, 1M for the replay learner
-    assert "| breakout | pqn lf | 128 | [128, 64, 64] | 20,000 | 8.3 min | 10M steps: 8.3 min |" in md
-    assert "| replay lf (cpu preset) | 128 | [128, 64, 64] | 2,000 | 83.3 min | 1M steps: 8.3 min |" in md
+    assert "| breakout | pqn lf | 128 | [128, 64, 64] | 20,000 | 10M steps: 8.3 min |" in md
+    assert "| replay lf (cpu preset) | 128 | [128, 64, 64] | 2,000 | 1M steps: 8.3 min |" in md
     assert (
         "pqn lf / pqn dqn (backprop, matched MLP): 0.80x" in md
         and "pqn lf / replay lf, env steps per second: 10.0x" in md
