@@ -249,3 +249,5 @@ def test_layer_update_times_the_presets_run_under_each_mode(tmp_path):
     assert res["preset_layer_update"] == "loop" and set(res["ratio_to_preset"]) == {"loop", "fused"}
     assert all(len(r["env_steps_per_s_rounds"]) == 2 and r["env_steps_per_s"] > 0 for r in res["rows"])
     assert json.loads((tmp_path / "r.json").read_text())["rows"][1]["layer_update"] == "fused"
+    (pqn,) = configs("lf", "breakout", ["vmap"], 1, quick=False, learner="pqn")
+    assert (pqn.learner, pqn.num_envs, pqn.layer_update) == ("pqn", 128, "vmap")
