@@ -232,10 +232,10 @@ PRESET_OVERRIDES: dict[tuple[str, str], dict] = {
     ("lf", "cpu"): dict(_CPU_LF, layer_norm=True, scaled_q=True),
     # AD's attention reads the whole cell input through 8 heads: ~5x the MACs of
     # an LF cell of the same width, so the cpu preset narrows it and trains half as often.
-    # Cell by cell, not fused: for AD the fused update measured slower (update at
-    # the reference's widths [128, 96, 96], batch 32: loop 10.6, fused 12.6 ms;
-    # python -m benchmarks.components --agent ad --layers 128,96,96 --batch 32).
-    ("ad", "cpu"): dict(_CPU_LF, layers=(64, 48, 48), train_every=8, layer_update="loop"),
+    # Fused, as LF: lone updates ranked loop ahead (at [128, 96, 96], batch 32), but the
+    # preset's own training ran 1.05x faster fused on both learners, every round
+    # (python -m benchmarks.layer_update --agent ad [--learner pqn]; benchmarks/NOTES.md).
+    ("ad", "cpu"): dict(_CPU_LF, layers=(64, 48, 48), train_every=8, layer_update="fused"),
     ("dqn", "cpu"): _CPU_LF,
     ("dqn_minatar", "cpu"): dict(total_steps=1_000_000, eps_fraction=0.1),
     # Paper settings (DESIGN 1.1-1.3). LF: the ICLR network and 5M steps.

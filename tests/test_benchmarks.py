@@ -236,7 +236,7 @@ def test_optimizer_ab_times_the_same_arithmetic_both_ways():
 
 def test_layer_update_times_the_presets_run_under_each_mode(tmp_path):
     """benchmarks.layer_update: the preset's run with only layer_update changed, every mode
-    timed per round, each one's ratio to the preset's own mode (AD's: loop)."""
+    timed per round, each one's ratio to the preset's own mode (AD's on MinAtar: fused)."""
     from benchmarks.layer_update import configs, main, ratios
 
     loop, fused = configs("ad", "breakout", ["loop", "fused"], 3, quick=False)
@@ -246,7 +246,7 @@ def test_layer_update_times_the_presets_run_under_each_mode(tmp_path):
         [dict(layer_update="loop", env_steps_per_s=800.0), dict(layer_update="fused", env_steps_per_s=1000.0)], "loop"
     ) == dict(loop=1.0, fused=1.25)
     res = main(["--agent", "ad", "--rounds", "2", "--quick", "--out", str(tmp_path / "r.json")])
-    assert res["preset_layer_update"] == "loop" and set(res["ratio_to_preset"]) == {"loop", "fused"}
+    assert res["preset_layer_update"] == "fused" and set(res["ratio_to_preset"]) == {"loop", "fused"}
     assert all(len(r["env_steps_per_s_rounds"]) == 2 and r["env_steps_per_s"] > 0 for r in res["rows"])
     assert json.loads((tmp_path / "r.json").read_text())["rows"][1]["layer_update"] == "fused"
     (pqn,) = configs("lf", "breakout", ["vmap"], 1, quick=False, learner="pqn")
