@@ -3,9 +3,10 @@
     python -m benchmarks.layer_update [--agent ad] [--env breakout] [--learner replay|pqn]
                                       [--modes loop,fused] [--seeds 1] [--rounds 5] [--out FILE] [--quick]
 
-The cpu preset picks one ``layer_update`` per agent (``loop`` for AD, ``fused``
-for LF). The lone-update timings of :mod:`benchmarks.components` rank them
-outside the training loop, where XLA schedules them differently; this times
+The cpu preset picks one ``layer_update`` per agent and task family (on MinAtar
+``fused`` for LF and AD since this sitting; ``loop`` for AD on classic control).
+The lone-update timings of :mod:`benchmarks.components` rank the modes outside
+the training loop, where XLA schedules them differently; this times
 the train chunks of the preset's run itself (after warm-up and compile) with
 only ``layer_update`` changed, every mode one chunk per round so that a drift
 of the machine's speed moves all alike, and gives each one's median and its
@@ -49,8 +50,9 @@ def main(argv=None) -> dict:
     ap.add_argument("--out", help="also write the JSON here")
     ap.add_argument("--quick", action="store_true", help="tiny sizes: checks the plumbing, times nothing")
     args = ap.parse_args(argv)
+    modes = args.modes.split(",")
     try:
-        cfgs = configs(args.agent, args.env, args.modes.split(","), args.seeds, args.quick, args.learner)
+        cfgs = configs(args.agent, args.env, modes, args.seeds, args.quick, args.learner)
     except ConfigError as e:
         ap.error(str(e))
     preset_mode = make_config(dict(env=args.env, agent=args.agent, preset="cpu", learner=args.learner)).layer_update
@@ -63,7 +65,7 @@ def main(argv=None) -> dict:
         preset_layer_update=preset_mode,
         quick=args.quick,
         rows=rows,
-        ratio_to_preset=ratios(rows, preset_mode) if preset_mode in args.modes.split(",") else {},
+        ratio_to_preset=ratios(rows, preset_mode) if preset_mode in modes else {},
     )
     for r in rows:
         print(

@@ -385,11 +385,12 @@ CLAIMS = (
 )
 
 
-def claims_section(runs: dict, games, agents=("lf", "ad")) -> list[str]:
-    """Each claim of the ablations as a verdict per (game, agent): the difference of
-    mean training returns (full minus ablated; for the upper cells, top cell minus
-    bottom cell of the full run's final evaluation, paired by seed) with a 95%
-    bootstrap interval over seeds. Supported: the interval is above 0."""
+def claims_section(runs: dict, games, agents) -> list[str]:
+    """Each claim of the ablations as a verdict per (game, full variant of ``agents``: an
+    experiment's ``heads``): the difference of mean training returns (full minus
+    ablated; for the upper cells, top cell minus bottom cell of the full run's final
+    evaluation, paired by seed) with a 95% bootstrap interval over seeds. Supported:
+    the interval is above 0."""
     lines = [
         "Claims (the paper: the full network ahead of each ablation, and its upper cells using what the lower "
         "compute). Difference of means with a 95% percentile-bootstrap interval over seeds; supported when the "

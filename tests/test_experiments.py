@@ -438,7 +438,7 @@ def test_claims_get_a_verdict_from_the_runs_they_compare():
 
     full = rec("lf", [10.0, 11.0, 12.0, 13.0, 14.0], {"cell0": [1.0] * 5, "cell1": [2.0] * 5, "cell2": [3.0] * 5})
     runs = {("seaquest", "lf"): full, ("seaquest", "lf-nofwd"): rec("lf-nofwd", [0.0, 1.0, 2.0, 3.0, 4.0])}
-    md = "\n".join(report.claims_section(runs, ["seaquest"]))
+    md = "\n".join(report.claims_section(runs, ["seaquest"], ("lf", "ad")))
     assert (
         "| forward connections carry what the lower cells need (full vs forward connections off) | Seaquest | lf" in md
     )
