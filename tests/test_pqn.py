@@ -14,7 +14,7 @@ from lfjax.agents import lf
 from lfjax.config import ConfigError, make_config, run_shape
 from lfjax.kernels import losses
 from lfjax.kernels.network import Context, init_network, network_step, out_masks, stack_cells
-from lfjax.learners import pqn
+from lfjax.learners import pqn, rollout, trainer
 from lfjax.probes import ConstantReward, TwoStepChain, probe_spec
 from lfjax.train import main, make_trainer
 from tests.helpers import tiny_cfg
@@ -208,6 +208,39 @@ def run_probe(env: str, **kw):
     for c in range(t.shape.num_chunks):
         ts, _ = chunk(ts, c)
     return cfg, spec, ts.params
+
+
+@pytest.mark.parametrize("agent", ["lf", "ad", "dqn"])
+def test_next_state_q_is_the_forward_over_next_states(agent):
+    # CartPole played at random, cut at 12 steps: a 32-step rollout has episodes that
+    # terminate, that are truncated (up to 3 per env) and that run on past its end
+    cfg = tiny_cfg(
+        agent=agent, learner="pqn", max_episode_steps=12, num_envs=6, rollout_steps=32, num_minibatches=4,
+        eps_start=1.0, eps_end=1.0, total_steps=6 * 32 * 4, log_interval=6 * 32,
+    )  # fmt: skip
+    st = rollout.make_static(cfg)
+    assert pqn.truncation_gathers(st) == 3
+    ts = jax.jit(functools.partial(trainer.init_state, st))(jax.random.key(3))
+    _, ro, _ = jax.jit(functools.partial(rollout.rollout, st, num_steps=32))(ts)
+    ended = np.asarray(ro.terminated | ro.truncated)
+    assert np.asarray(ro.terminated)[:-1].any() and np.asarray(ro.truncated & ~ro.terminated)[:-1].any()
+    assert (ended[:-1].sum(0) >= 2).any()  # some env ends more than once inside the rollout
+    got = jax.jit(functools.partial(pqn.next_state_q, st))(ts.params, ro)
+    forward = jax.vmap(functools.partial(rollout.q_batch, st.agent), in_axes=(None, 0, 0))
+    want = forward(ts.params, ro.next_context, ro.next_obs)[0]
+    read = ~np.asarray(ro.terminated)  # a terminal step's entry is never read (discount 0)
+    # the same products at batch E against T x E: float rounding only (AD's row
+    # standardisation amplifies it to ~3e-5); a misplaced state is off by O(1)
+    np.testing.assert_allclose(np.asarray(got)[read], np.asarray(want)[read], rtol=1e-4, atol=1e-4)
+
+
+def test_truncation_gathers_bound():
+    def gathers(**kw):
+        return pqn.truncation_gathers(rollout.make_static(tiny_cfg(learner="pqn", num_minibatches=4, **kw)))
+
+    assert gathers(max_episode_steps=12, rollout_steps=32) == 3  # truncations at t = 11, 23 (and 35 > 30)
+    assert gathers(max_episode_steps=31, rollout_steps=32) == 1
+    assert gathers(env="breakout", rollout_steps=32) == 1  # no cap: at most the one never reached
 
 
 @pytest.mark.parametrize("lam", [0.0, 1.0])

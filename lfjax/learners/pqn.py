@@ -8,9 +8,10 @@ One iteration of the learner is :func:`block` (the trainer's ``train_chunk`` run
    ``lax.scan`` (:func:`lfjax.learners.rollout.rollout`), acting epsilon-greedy on the
    acting head's Q (:func:`lfjax.learners.rollout.env_step`, the replay learner's own);
    the context h_{t-1} is carried and reset to zeros at every episode start;
-2. **targets**, once per rollout, with the rollout's parameters: one batched
-   forward over the T x E next states (the final observation where an episode
-   ended, seen in the acting-time context h_t) gives every cell's Q-values;
+2. **targets**, once per rollout, with the rollout's parameters: every cell's
+   Q-values of the T x E next states (the final observation where an episode
+   ended, seen in the acting-time context h_t), read off the acting forwards
+   where they saw that state (:func:`next_state_q`);
    :func:`cell_lambda_targets` runs Peng's Q(lambda) backward over the rollout
    **per cell from that cell's own Q-values** (cell l bootstraps on
    max_a Q^l(s_{t+1}); no target network); a terminal step does not bootstrap,
@@ -79,6 +80,58 @@ def cell_lambda_targets(r_t, terminated_t, truncated_t, q_t, gamma, lambda_) -> 
     return jax.lax.stop_gradient(per_env(r_t, discount_t, q_t, end_t))
 
 
+def truncation_gathers(static: Static) -> int | None:
+    """How many truncated steps one env can have among a rollout's first T - 1, or
+    None where that is not known (a host env): :func:`next_state_q`'s static bound.
+
+    A gymnax env truncates only when its episode reaches ``max_steps_in_episode``
+    steps (``Environment.is_truncated``), so two truncations of one env are at least
+    that many steps apart.
+    """
+    limit = getattr(static.env.params, "max_steps_in_episode", None)
+    if static.env.params is None or limit is None:
+        return None
+    return -(-(static.shape.acts_per_block - 1) // max(int(limit), 1))
+
+
+def next_state_q(static: Static, params, ro: rollout.EnvStep) -> jax.Array:
+    """Every cell's Q-values ``[T, E, C, A]`` of the state after each step of the
+    rollout ``ro`` (leaves ``[T, E, ...]``), seen in its context h_t: what one forward
+    over ``ro.next_obs`` in ``ro.next_context`` gives, at 1/T of its cost.
+
+    Where step t did not end its episode, s_{t+1} in h_t is what the acting forward
+    of step t + 1 saw, so its Q-values are ``ro.q[t + 1]``. What is left is
+    forwarded, E states at a time: the states after the last step, and the final
+    observation of a truncated step (which bootstraps on it). A terminated step's
+    entry keeps the reset state's Q-values: its target does not bootstrap
+    (``discount_t`` is 0 there), so they are never read. Without the bound of
+    :func:`truncation_gathers` (a host env), or where it saves nothing, the whole
+    forward.
+    """
+    agent = static.agent
+    num_steps, num_envs = ro.reward.shape
+    gathers = truncation_gathers(static)
+    if gathers is None or gathers + 1 >= num_steps:
+        forward = jax.vmap(functools.partial(rollout.q_batch, agent), in_axes=(None, 0, 0))  # over T
+        return forward(params, ro.next_context, ro.next_obs)[0]
+
+    def q_at(t, env):  # [E] step indices, one per env: the forward of those E next states
+        ctx = jax.tree.map(lambda x: x[t, env], ro.next_context)
+        return rollout.q_batch(agent, params, ctx, ro.next_obs[t, env])[0]
+
+    env = jnp.arange(num_envs)
+    last = jnp.full((num_envs,), num_steps - 1)
+    q_next = jnp.concatenate([ro.q[1:], q_at(last, env)[None]])
+    bootstraps = (ro.truncated & jnp.logical_not(ro.terminated))[:-1]  # [T - 1, E]
+    rank = jnp.cumsum(bootstraps, axis=0)
+    for k in range(gathers):
+        hit = bootstraps & (rank == k + 1)  # each env's (k + 1)-th truncated step, if any
+        t = jnp.argmax(hit, axis=0)
+        found = jnp.any(hit, axis=0)[:, None, None]
+        q_next = q_next.at[t, env].set(jnp.where(found, q_at(t, env), q_next[t, env]))
+    return q_next
+
+
 def flatten(samples: Samples) -> Samples:
     """``[T, E, ...]`` -> ``[T * E, ...]``."""
     return jax.tree.map(lambda x: x.reshape((-1, *x.shape[2:])), samples)
@@ -128,8 +181,7 @@ def block(static: Static, ts: TrainState, t0: jax.Array) -> tuple[TrainState, Bl
     del t0
     cfg, agent = static.cfg, static.agent
     ts, ro, stats = rollout.rollout(static, ts, static.shape.acts_per_block)  # ro: EnvStep [T, E, ...]
-    q_rollout = jax.vmap(functools.partial(rollout.q_batch, agent), in_axes=(None, 0, 0))  # over T
-    q_next, _ = q_rollout(ts.params, ro.next_context, ro.next_obs)  # [T, E, C, A], rollout params
+    q_next = next_state_q(static, ts.params, ro)  # [T, E, C, A], the rollout's parameters
     y = cell_lambda_targets(ro.reward, ro.terminated, ro.truncated, q_next, ts.hyper.gamma, cfg.td_lambda)
     samples = flatten(Samples(obs=ro.obs, context=ro.context, action=ro.action, y=y))
     key, k_epochs = jax.random.split(ts.key)

@@ -68,6 +68,7 @@ class EnvStep(NamedTuple):
     truncated: jax.Array
     next_obs: jax.Array  # s_{t+1}: the final observation where the episode ended
     next_context: Any  # h_t, before the reset at an episode end: the context s_{t+1} is seen in
+    q: jax.Array  # [E, C, A] every cell's Q-values of s_t in h_{t-1}: what the action was chosen on
 
 
 class StepStats(NamedTuple):
@@ -278,13 +279,22 @@ def q_batch(agent: Agent, params, context, obs: jax.Array):
     return jax.vmap(agent.act, in_axes=(None, 0, 0))(params, context, obs)
 
 
+def head_actions(q: jax.Array, weights: jax.Array, epsilon: jax.Array, key: jax.Array):
+    """Epsilon-greedy actions of ``E`` envs on the head ``weights [C]`` of every cell's
+    ``q [E, C, A]``: ``(action [E], q_head [E, A])``; one key per env from ``key``."""
+    chex.assert_rank(q, 3)
+    chex.assert_shape(weights, (q.shape[1],))
+    q_head = jnp.einsum("eca,c->ea", q, weights)
+    keys = jax.random.split(key, q.shape[0])
+    action = jax.vmap(epsilon_greedy, in_axes=(0, 0, None))(keys, q_head, epsilon)
+    return action, q_head
+
+
 def act_on_head(agent: Agent, params, context, obs: jax.Array, weights: jax.Array, epsilon: jax.Array, key: jax.Array):
     """Epsilon-greedy actions of ``E`` envs on the head ``weights [C]``, and that head's
     Q-values: ``(action [E], q_head [E, A], context' [E, ...])``; one key per env from ``key``."""
     q, context_new = q_batch(agent, params, context, obs)
-    q_head = jnp.einsum("eca,c->ea", q, weights)
-    keys = jax.random.split(key, obs.shape[0])
-    action = jax.vmap(epsilon_greedy, in_axes=(0, 0, None))(keys, q_head, epsilon)
+    action, q_head = head_actions(q, weights, epsilon, key)
     return action, q_head, context_new
 
 
@@ -309,7 +319,8 @@ def env_step(static: Static, ts: TrainState) -> tuple[TrainState, EnvStep, StepS
     key, k_act, k_env = jax.random.split(ts.key, 3)
     k_act, k_env = local_key(static, k_act), local_key(static, k_env)
     eps = static.epsilon(ts.env_steps, ts.hyper)
-    action, ctx_new = act(static, ts.params, ts.context, ts.obs, static.act_weights, eps, k_act)
+    q, ctx_new = q_batch(static.agent, ts.params, ts.context, ts.obs)
+    action, _ = head_actions(q, static.act_weights, eps, k_act)
     obs, env_state, reward, terminated, truncated, final_obs = envs.step(static.env, k_env, ts.env_state, action)
     done = terminated | truncated
     step = EnvStep(
@@ -323,6 +334,7 @@ def env_step(static: Static, ts: TrainState) -> tuple[TrainState, EnvStep, StepS
         truncated=truncated,
         next_obs=final_obs,
         next_context=ctx_new,
+        q=q,
     )
     ep_return = ts.ep_return + reward
     ep_length = ts.ep_length + 1
