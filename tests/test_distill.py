@@ -24,7 +24,10 @@ def test_collect_records_the_teachers_states_and_its_q_there():
     first, _ = envs.reset(trainer.env, jax.random.split(key)[0], 3)
     np.testing.assert_array_equal(data.obs[:3], first)  # step 0 of each env, in env order
     q, _ = q_batch(trainer.agent, params, broadcast(trainer.agent.init_context(), 120), data.obs)
-    np.testing.assert_allclose(data.q, q[:, 0], rtol=1e-6)  # the acting head's Q of each visited state
+    # the acting head's Q of each visited state. Acting ran the net on 3 states at a time,
+    # this on 120: the matmuls' blocking differs with the batch, and on some CPUs so does
+    # the last bit (1.05e-6 relative seen, 2026-12-18); another state's Q is off by ~1e-1
+    np.testing.assert_allclose(data.q, q[:, 0], rtol=1e-5, atol=1e-7)
     assert len({tuple(np.asarray(o)) for o in data.obs}) > 10  # the envs moved
 
 
