@@ -5,6 +5,8 @@ published numbers: sticky actions with probability 0.1 and no 1000-step
 episode cap (Freeway keeps its own 2500-step game clock). Observations are
 flattened; the step API is gymnax 1.0's ``obs, state, r, terminated,
 truncated, info`` with ``info["final_observation"]`` the pre-reset obs.
+Seaquest is gymnax's game on smaller entity buffers (:mod:`lfjax.seaquest`),
+the same step for step and ~9x cheaper to step.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ import jax.numpy as jnp
 from gymnax.wrappers import FlattenObservationWrapper, StickyActionWrapper
 
 from lfjax.env_names import GYMNASIUM_PREFIX, GYMNAX_IDS, SHORT_NAMES, resolve_env_name
+from lfjax.seaquest import CompactSeaquest, timings_are_default
 
 __all__ = ["GYMNAX_IDS", "SHORT_NAMES", "EnvSpec", "make_env", "resolve_env_name", "reset", "step"]
 
@@ -46,6 +49,8 @@ def make_env(name: str, sticky_prob: float = 0.1, max_episode_steps: int = 0) ->
         return EnvSpec(**describe(gid, sticky_prob, max_episode_steps))
     minatar = gid.endswith("-MinAtar")
     base, params = gymnax.make(gid)
+    if gid == "Seaquest-MinAtar" and timings_are_default(params):
+        base = CompactSeaquest()  # the same game, ~9x cheaper per step (lfjax.seaquest)
     obs_shape = tuple(base.observation_space(params).shape)
     if max_episode_steps > 0:
         params = params.replace(max_steps_in_episode=max_episode_steps)

@@ -104,7 +104,7 @@ LAYERS = (
     (
         "base",
         {"lfjax", "lfjax.errors", "lfjax.config", "lfjax.hyper"}
-        | {"lfjax.env_names", "lfjax.envs", "lfjax.host_env", "lfjax.probes"},
+        | {"lfjax.env_names", "lfjax.envs", "lfjax.seaquest", "lfjax.host_env", "lfjax.probes"},
     ),
     ("kernels", "lfjax.kernels"),
     ("agents", "lfjax.agents"),
