@@ -95,3 +95,36 @@ def test_state_space_has_the_buffer_sizes():
     for buffer, cap in CAPACITY.items():
         assert space.spaces[buffer].shape[0] == cap
         assert space.spaces[_COUNT_FIELD[buffer]].n == cap + 1
+
+
+def test_a_checkpoint_with_gymnax_buffers_loads(tmp_path):
+    """A Seaquest run checkpointed before lfjax.seaquest (gymnax's 100-row buffers)
+    resumes: its live rows are kept, the empty rows past lfjax's are dropped."""
+    from typing import Any, NamedTuple
+
+    from lfjax.io import store
+
+    class Host(NamedTuple):
+        hyper: Any
+        env_state: Any
+
+    spec = envs.make_env("seaquest")
+    _, state = envs.reset(spec, jax.random.key(0), 4)
+    _, played = envs.step(spec, jax.random.key(1), state, jnp.full((4,), 5))[:2]
+    host = jax.tree.map(lambda x: jnp.asarray(x), Host(hyper={"lr": jnp.ones(4)}, env_state=played))
+    old_inner = played.env_state.replace(
+        **{b: jnp.pad(getattr(played.env_state, b), ((0, 0), (0, 100 - cap), (0, 0))) for b, cap in CAPACITY.items()}
+    )
+    old = host._replace(env_state=played.replace(env_state=old_inner))
+    (tmp_path / "checkpoint").mkdir()
+    store.save_state(tmp_path, old, chunk=3)
+    got, chunk = store.load_state(tmp_path, host)
+    assert chunk == 3
+    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(host), strict=True):
+        assert a.shape == b.shape and bool(jnp.all(a == b))
+
+    # a buffer with a live row past lfjax's capacity is not cut: the load says it does not fit
+    bad = old_inner.replace(e_fish=old_inner.e_fish.at[:, CAPACITY["e_fish"]].set(1))
+    store.save_state(tmp_path, old._replace(env_state=played.replace(env_state=bad)), chunk=3)
+    with pytest.raises(store.CheckpointError, match="does not fit"):
+        store.load_state(tmp_path, host)

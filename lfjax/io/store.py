@@ -114,8 +114,14 @@ def load_state(out: Path, host_template):
 
 
 def _upgrade_checkpoint(path: Path, host_template) -> None:
-    """Checkpoints written before sweeps existed have no ``hyper`` in the state:
-    add the config's values (what those runs used), in place, atomically."""
+    """Bring a checkpoint of an older lfjax up to date, in place, atomically:
+
+    - written before sweeps existed, it has no ``hyper`` in the state: add the
+      config's values (what those runs used);
+    - a Seaquest run's, written before :mod:`lfjax.seaquest`, holds gymnax's
+      100-row entity buffers: keep their live rows, the ones lfjax's buffers hold
+      (the rows past those are empty in every state the game can reach).
+    """
     from flax import serialization
 
     try:
@@ -123,9 +129,34 @@ def _upgrade_checkpoint(path: Path, host_template) -> None:
     except Exception:
         return  # restore_msgpack reports unreadable files
     state = raw.get("state") if isinstance(raw, dict) else None
-    if isinstance(state, dict) and "hyper" not in state:
+    if not isinstance(state, dict):
+        return
+    changed = False
+    if "hyper" not in state:
         state["hyper"] = serialization.to_state_dict(host_template.hyper)
+        changed = True
+    changed |= _trim_entity_buffers(state, serialization.to_state_dict(host_template))
+    if changed:
         _atomic_write_bytes(path, serialization.msgpack_serialize(raw))
+
+
+def _trim_entity_buffers(saved: dict, template: dict) -> bool:
+    """Cut Seaquest entity buffers in ``saved`` to ``template``'s rows where the rows
+    cut are all zero (anything else stays, for restore_msgpack to report); whether any was cut."""
+    from lfjax.seaquest import CAPACITY
+
+    changed = False
+    for name, value in saved.items():
+        want = template.get(name) if isinstance(template, dict) else None
+        if isinstance(value, dict):
+            changed |= _trim_entity_buffers(value, want if isinstance(want, dict) else {})
+        elif name in CAPACITY and want is not None and np.ndim(value) == np.ndim(want) >= 2:
+            rows = np.shape(want)[-2]
+            same_else = np.shape(value)[:-2] == np.shape(want)[:-2] and np.shape(value)[-1] == np.shape(want)[-1]
+            if same_else and np.shape(value)[-2] > rows and not np.any(np.asarray(value)[..., rows:, :]):
+                saved[name] = np.asarray(value)[..., :rows, :]
+                changed = True
+    return changed
 
 
 # ---------------------------------------------------------------------------
