@@ -251,3 +251,17 @@ def test_layer_update_times_the_presets_run_under_each_mode(tmp_path):
     assert json.loads((tmp_path / "r.json").read_text())["rows"][1]["layer_update"] == "fused"
     (pqn,) = configs("lf", "breakout", ["vmap"], 1, quick=False, learner="pqn")
     assert (pqn.learner, pqn.num_envs, pqn.layer_update) == ("pqn", 128, "vmap")
+
+
+def test_seaquest_ab_times_both_games():
+    from benchmarks import seaquest_ab
+    from lfjax import envs
+
+    out = seaquest_ab.main(["--envs", "4", "--steps", "8", "--train", "", "--rounds", "2"])
+    assert set(out["env_steps_per_s"]) == {"env alone, 4 envs, gymnax", "env alone, 4 envs, lfjax"}
+    assert set(out["speedup"]) == {"env alone, 4 envs"} and out["speedup"]["env alone, 4 envs"] > 0
+    assert all(len(r) == 2 for r in out["rounds_all"].values())
+    with seaquest_ab.game("gymnax"):  # the A side really is gymnax's game
+        assert envs.make_env("seaquest").env._env._env.__class__.__name__ == "MinSeaquest"
+    assert envs.make_env("seaquest").env._env._env.__class__.__name__ == "CompactSeaquest"
+    assert seaquest_ab.training_cfg("pqn").learner == "pqn" and seaquest_ab.training_cfg("replay").env == "seaquest"
