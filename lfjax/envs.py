@@ -6,7 +6,7 @@ episode cap (Freeway keeps its own 2500-step game clock). Observations are
 flattened; the step API is gymnax 1.0's ``obs, state, r, terminated,
 truncated, info`` with ``info["final_observation"]`` the pre-reset obs.
 Seaquest is gymnax's game on smaller entity buffers (:mod:`lfjax.seaquest`),
-the same step for step and ~9x cheaper to step.
+the same step for step and 5-8x cheaper to step (benchmarks.seaquest_ab).
 """
 
 from __future__ import annotations
@@ -50,7 +50,7 @@ def make_env(name: str, sticky_prob: float = 0.1, max_episode_steps: int = 0) ->
     minatar = gid.endswith("-MinAtar")
     base, params = gymnax.make(gid)
     if gid == "Seaquest-MinAtar" and timings_are_default(params):
-        base = CompactSeaquest()  # the same game, ~9x cheaper per step (lfjax.seaquest)
+        base = CompactSeaquest()  # the same game, 5-8x cheaper per step (lfjax.seaquest)
     obs_shape = tuple(base.observation_space(params).shape)
     if max_episode_steps > 0:
         params = params.replace(max_steps_in_episode=max_episode_steps)
