@@ -675,14 +675,20 @@ def validate(cfg: Config) -> None:
     if cfg.data_shards != 1:
         n = cfg.data_shards
         _check(n >= 1, f"data_shards={n}: must be >= 1 (1 = no data parallelism)")
-        _check(cfg.learner == "replay", f"data_shards={n} splits the replay; learner={cfg.learner} has none")
         _check(
             not is_gymnasium(cfg.env),
             f"data_shards={n}: env={cfg.env} is stepped on the host; data parallelism needs a jax env",
         )
-        for name in ("num_envs", "batch_size", "buffer_size"):
+        for name in ("num_envs",) + (("batch_size", "buffer_size") if cfg.learner == "replay" else ()):
             v = getattr(cfg, name)
             _check(v % n == 0, f"data_shards={n} must divide {name}={v} (each shard holds 1/{n} of it)")
+        if cfg.learner == "pqn":  # each shard cuts its own rollout into the minibatches' parts
+            local = cfg.rollout_steps * cfg.num_envs // n
+            _check(
+                local % cfg.num_minibatches == 0,
+                f"num_minibatches={cfg.num_minibatches} must divide each data shard's rollout_steps*num_envs/"
+                f"{n}={local} (learner=pqn, data_shards={n})",
+            )
     for name, vals in cfg.sweep:
         for v in vals:  # every grid point must be a valid config of its own
             try:

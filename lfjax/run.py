@@ -118,8 +118,9 @@ def announce(s: driver.Setup, out: Path) -> None:
             f"{mine[0] if mine else '-'}..{mine[-1] if mine else '-'}"
             + (f"; padded to {layout.padded}" if layout.padded != s.grid.num_runs else "")
             + (
-                f"; data_shards={layout.data_shards}: each run's envs, replay and batch split over "
-                f"{layout.data_shards} devices"
+                f"; data_shards={layout.data_shards}: each run's envs, "
+                + ("replay and batch" if cfg.learner == "replay" else "rollout and minibatches")
+                + f" split over {layout.data_shards} devices"
                 if layout.data_shards > 1
                 else ""
             ),

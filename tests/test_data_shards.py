@@ -85,6 +85,57 @@ UPDATE_ON_SHARDS = """
 """
 
 
+FIT_ON_SHARDS = """
+    import jax, jax.numpy as jnp, numpy as np
+    from jax.sharding import Mesh, PartitionSpec as P
+    from lfjax.agents import make_agent
+    from lfjax.config import make_config
+    from lfjax.envs import make_env
+
+    base = dict(env="breakout", preset="cpu", learner="pqn", layers=(8, 6, 6), dqn_layers=(16, 16),
+                num_envs=4, max_grad_norm=1.0)
+    mesh = Mesh(np.asarray(jax.devices()[:2]), ("data",))
+    for agent, extra in (("lf", {}), ("lf", dict(layer_update="vmap")), ("lf", dict(layer_update="loop")),
+                         ("ad", {}), ("dqn", {})):
+        env = make_env("breakout", 0.1, 0)
+        one = make_agent(make_config(base, agent=agent, **extra), env)
+        ks = jax.random.split(jax.random.key(2), 5)
+        params = one.init(ks[0])
+        b, d = 16, env.obs_dim
+        obs = jax.random.bernoulli(ks[1], 0.2, (b, d)).astype(jnp.uint8)
+        ctx = jax.tree.map(lambda x: jnp.abs(jax.random.normal(ks[2], (b, *x.shape))), one.init_context())
+        a = jax.random.randint(ks[3], (b,), 0, env.num_actions)
+        y = jax.random.normal(ks[4], (b, one.num_cells))
+        whole, _, _ = one.fit(params, one.init_opt(params), obs, ctx, a, y)
+        for shards in (2, 1):  # 1: the same split without the all-reduce (must differ)
+            ag = make_agent(make_config(base, agent=agent, data_shards=shards, **extra), env)
+            def on_shard(p, o, x, c, a, y, ag=ag):
+                return jax.tree.map(lambda v: v[None], ag.fit(p, o, x, c, a, y)[0])
+
+            data = P("data")
+            f = jax.jit(jax.shard_map(on_shard, mesh=mesh, in_specs=(P(), P(), data, data, data, data),
+                                      out_specs=data, check_vma=False))
+            got = f(params, ag.init_opt(params), obs, ctx, a, y)
+            err = max(float(jnp.max(jnp.abs(g[i] - w))) for g, w in zip(jax.tree.leaves(got),
+                      jax.tree.leaves(whole)) for i in range(2))
+            same = all(bool(jnp.all(g[0] == g[1])) for g in jax.tree.leaves(got))
+            print(agent, extra.get("layer_update", "-"), shards, f"{err:.3g}", same)
+"""
+
+
+def test_a_pqn_fit_on_two_shards_is_the_whole_minibatchs_fit():
+    # learner=pqn's step (Agent.fit): the shards' parts of a minibatch take the whole one's step
+    # (one step of RAdam at lr 5e-4 moves a parameter ~1e-4 or less: hence the bounds,
+    # measured 4e-10..4e-9 with the all-reduce and 3e-5..2e-4 without)
+    rows = [line.split() for line in run_script(FIT_ON_SHARDS)]
+    assert len(rows) == 10
+    for agent, layout, shards, err, same in rows:
+        if shards == "2":
+            assert float(err) < 1e-7 and same == "True", (agent, layout, err, same)
+        else:
+            assert float(err) > 1e-5 and same == "False", (agent, layout, err, same)
+
+
 def test_an_update_on_two_shards_is_the_whole_batchs_update():
     rows = [line.split() for line in run_script(UPDATE_ON_SHARDS)]
     assert len(rows) == 8
@@ -135,6 +186,52 @@ def test_a_driven_run_on_two_shards_holds_one_set_of_parameters_and_resumes_exac
     assert out["resume_exact"] == "True"
 
 
+PQN = dict(
+    env="breakout",
+    learner="pqn",
+    total_steps=40960,
+    layers=(8, 6, 6),
+    dqn_layers=(16, 16),
+    num_envs=16,
+    rollout_steps=8,
+    num_minibatches=4,
+    eval_episodes=2,
+    eval_max_steps=100,
+    progress=False,
+)
+
+PQN_DRIVEN = """
+    import jax, numpy as np
+    from lfjax.config import make_config
+    from lfjax.drivers import driver
+
+    for agent in ("lf", "ad", "dqn"):
+        s = driver.setup(make_config(%r, agent=agent, data_shards=2))
+        straight = driver.drive(s, driver.initial(s))
+        host = driver.to_host(s.layout, straight.state)
+        leaves = jax.tree.leaves(straight.state.params)
+        equal = all(np.array_equal(*[np.asarray(x.data) for x in l.addressable_shards]) for l in leaves)
+        obs = np.asarray(host.obs)  # [runs, envs, ...]: the two shards' envs are their own
+        differ = not np.array_equal(obs[:, :8], obs[:, 8:])
+        c = driver.initial(s)
+        for _ in range(s.trainer.shape.num_chunks // 2):
+            c, _ = driver.step(s, c)
+        c = driver.Carry(driver.from_host(s.layout, driver.to_host(s.layout, c.state)), c.chunk)
+        c = driver.drive(s, c)
+        exact = all(np.array_equal(x, y) for x, y in zip(jax.tree.leaves(driver.to_host(s.layout, c.state)),
+                                                         jax.tree.leaves(host)))
+        print(agent, obs.shape[1], int(host.env_steps[0]) == s.trainer.shape.total_steps, equal, differ, exact)
+"""
+
+
+def test_a_pqn_run_on_two_shards_holds_one_set_of_parameters_and_resumes_exactly():
+    rows = [line.split() for line in run_script(PQN_DRIVEN % (PQN,))]
+    assert [r[0] for r in rows] == ["lf", "ad", "dqn"]
+    for agent, envs, steps, equal, differ, exact in rows:
+        assert envs == "16" and steps == "True", (agent, envs, steps)  # the host sees the run, whole
+        assert equal == "True" and differ == "True" and exact == "True", (agent, equal, differ, exact)
+
+
 COLLECTIVES = r"""
     import re
     from lfjax.config import make_config
@@ -143,8 +240,8 @@ COLLECTIVES = r"""
     KINDS = "all-reduce|all-gather|reduce-scatter|all-to-all|collective-permute"
     # the compiled chunk programs' collectives, per HLO computation: XLA CPU runs a
     # computation's independent collectives at once, which can starve (CI, 2026-12-17)
-    for agent in ("lf", "dqn"):
-        s = driver.setup(make_config(%r, agent=agent, data_shards=2))
+    for agent, over in (("lf", %r), ("dqn", %r), ("lf-pqn", %r), ("ad-pqn", %r)):
+        s = driver.setup(make_config(over, agent=agent.split("-")[0], data_shards=2))
         c = driver.initial(s)
         for name in ("warmup_chunk", "train_chunk"):
             text = getattr(s.fns, name).lower(c.state, 0).compile().as_text()
@@ -156,9 +253,9 @@ COLLECTIVES = r"""
 
 
 def test_no_chunk_program_has_two_collectives_that_could_run_at_once():
-    rows = [line.split() for line in run_script(COLLECTIVES % (TINY,))]
+    rows = [line.split() for line in run_script(COLLECTIVES % (TINY, TINY, PQN, PQN))]
     assert rows, "no collective found: the check reads nothing"
-    for agent in ("lf", "dqn"):
+    for agent in ("lf", "dqn", "lf-pqn", "ad-pqn"):
         mine = [r for r in rows if r[0] == agent]
         assert {r[1] for r in mine} == {"warmup_chunk", "train_chunk"}, rows  # both gather their stats
         assert all(r[3] == "1" for r in mine), rows
@@ -188,7 +285,12 @@ def test_the_cli_shards_one_seed_over_the_cpu_by_default(tmp_path):
         (dict(sweep=(("lr", (1e-4, 3e-4)),)), 2, 1),
         (dict(batch_size=15), 2, 1),  # 2 does not divide it
         (dict(env="lunar_lander"), 2, 1),  # host env
-        (dict(env="cartpole", learner="pqn"), 2, 1),
+        (dict(env="cartpole", learner="pqn"), 2, 2),
+        (dict(learner="pqn"), 2, 2),
+        (dict(agent="ad"), 2, 1),  # slower on 2 shards (AUTO_UNSHARDED_AGENTS)
+        (dict(agent="ad", learner="pqn"), 2, 1),
+        (dict(agent="ad", data_shards=2), 2, 2),  # given: kept
+        (dict(learner="pqn", num_minibatches=128), 2, 1),  # 4 envs x 32 steps: a shard holds 64 samples
     ],
 )
 def test_auto_data_shards_is_two_only_for_one_shardable_run_on_a_multicore_cpu(over, cpus, shards):
@@ -212,7 +314,10 @@ def test_auto_is_the_command_lines_and_a_bad_key_still_names_itself():
         (dict(data_shards=3), "data_shards=3 must divide num_envs=4 (each shard holds 1/3 of it)"),
         (dict(data_shards=2, batch_size=15), "data_shards=2 must divide batch_size=15"),
         (dict(data_shards=0), "data_shards=0: must be >= 1"),
-        (dict(data_shards=2, learner="pqn", env="cartpole"), "data_shards=2 splits the replay; learner=pqn has none"),
+        (
+            dict(data_shards=2, learner="pqn", num_envs=4, rollout_steps=8, num_minibatches=32),
+            "num_minibatches=32 must divide each data shard's rollout_steps*num_envs/2=16",
+        ),
         (dict(data_shards=2, env="lunar_lander"), "is stepped on the host"),
     ],
 )

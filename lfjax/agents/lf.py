@@ -342,7 +342,7 @@ def make_lf_agent(cfg, obs_dim: int, num_actions: int) -> Agent:
         lr = cfg.lr if hyper is None else hyper.lr
         if layout == "stacked":
             grads, loss, q_mean = local_grads(params, spec, fit_inputs(params, spec, obs, ctx), a, y, cfg.loss)
-            params, opt_state = apply_stacked(params, opt_state, grads, lr)
+            params, opt_state = apply_stacked(params, opt_state, mean_over_shards(cfg, grads), lr)
         else:
             if cfg.layer_update == "fused":
                 _, qs, vjps = fused_forward(params, spec, obs.astype(jnp.float32), ctx)
@@ -350,7 +350,7 @@ def make_lf_agent(cfg, obs_dim: int, num_actions: int) -> Agent:
             else:
                 u = fit_inputs(params, spec, obs, ctx)
                 grads, loss, q_mean = local_grads_unpadded(params, spec, u, a, y, cfg.loss)
-            params, opt_state = apply_cells(params, opt_state, grads, lr)
+            params, opt_state = apply_cells(params, opt_state, mean_over_shards(cfg, grads), lr)
         return params, opt_state, UpdateMetrics(loss=loss, q_mean=q_mean)
 
     stacked = layout == "stacked"

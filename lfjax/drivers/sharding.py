@@ -93,25 +93,31 @@ def split_cpu_for_data_shards(argv: list[str]) -> None:
         split_cpu(n * max(runs, 1), strict=False)
 
 
-# At 2 on 2 cores one seed trains 1.2-1.5x faster (benchmarks.data_shards); more
-# shards are untimed, and each adds a participant to every update's all-reduce.
+# At 2 on 2 cores one seed trains 1.2-1.5x faster (benchmarks.data_shards: lf and dqn,
+# both learners; pqn's CartPole 1.85x); more shards are untimed, and each adds a
+# participant to every update's all-reduce.
 AUTO_SHARDS = 2
+# Agents whose one seed trains slower on 2 shards than on one device, so auto keeps 1:
+# AD's attention matmuls already keep XLA's intra-op threads busy, and halving them
+# only adds the rendezvous (Breakout, 2026-12-18: 0.87x replay, 0.83x pqn).
+AUTO_UNSHARDED_AGENTS = ("ad",)
 
 
 def resolve_data_shards(overrides: dict, cpu_devices: int) -> dict:
     """``overrides`` with ``data_shards=auto`` (the CLI's default: also when not given)
     made a count: 2 where the run is one run (one seed, no grid) on a CPU of
-    ``cpu_devices >= 2`` devices (0: not a CPU backend), in one process, on the replay
-    learner and a jax env, with 2 dividing its envs, batch and buffer; else 1. Its
-    seeds would otherwise leave a core idle; several runs fill the cores themselves.
-    A resumed run keeps its config.json's count."""
+    ``cpu_devices >= 2`` devices (0: not a CPU backend), in one process, of an agent not
+    in :data:`AUTO_UNSHARDED_AGENTS`, where ``data_shards=2`` is a valid config (a jax
+    env; 2 dividing its envs, and the replay's batch and buffer or pqn's per-shard
+    minibatches); else 1. Its seeds would otherwise leave a core idle; several runs
+    fill the cores themselves. A resumed run keeps its config.json's count."""
     if overrides.get("resume") or overrides.get("data_shards", AUTO) != AUTO:
         return overrides
     rest = {k: v for k, v in overrides.items() if k != "data_shards"}
     n = 1
     if cpu_devices >= AUTO_SHARDS and not _initialized():
         cfg = make_config(rest)  # a bad key is reported here, as the CLI would
-        if num_runs(cfg) == 1 and cfg.devices in (0, 1):
+        if num_runs(cfg) == 1 and cfg.devices in (0, 1) and cfg.agent not in AUTO_UNSHARDED_AGENTS:
             try:
                 make_config(dict(rest, data_shards=AUTO_SHARDS))  # every other condition
                 n = AUTO_SHARDS

@@ -185,6 +185,7 @@ def block(static: Static, ts: TrainState, t0: jax.Array) -> tuple[TrainState, Bl
     y = cell_lambda_targets(ro.reward, ro.terminated, ro.truncated, q_next, ts.hyper.gamma, cfg.td_lambda)
     samples = flatten(Samples(obs=ro.obs, context=ro.context, action=ro.action, y=y))
     key, k_epochs = jax.random.split(ts.key)
+    k_epochs = rollout.local_key(static, k_epochs)  # data shards: each permutes its own samples
     n0 = ts.num_updates
     linear = cfg.lr_decay == "linear"
 
