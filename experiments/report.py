@@ -316,10 +316,15 @@ def experiment_section(root: Path, name: str, budget: str, figures: list[str]) -
             f"{_minutes(rec.wall_seconds)} | {s['total_steps'] * a.n / max(rec.wall_seconds, 1e-9):.0f} |"
         )
     if missing:
-        rates = {}  # variant -> env steps per second (all seeds, all sittings) of a finished run
+        # variant -> env steps per second (all seeds, all sittings) of each of its finished runs:
+        # one variant's speed differs by game (AD's Seaquest runs at half its Breakout's), so the
+        # estimate is the range over the games it has finished, not the first one's rate
+        rates: dict[str, list[float]] = {}
         for (_, v), rec in runs.items():
             if rec is not None and rec.done and rec.wall_seconds > 0:
-                rates.setdefault(v, rec.summary["total_steps"] * len(rec.summary["final_return"]) / rec.wall_seconds)
+                rates.setdefault(v, []).append(
+                    rec.summary["total_steps"] * len(rec.summary["final_return"]) / rec.wall_seconds
+                )
         lines += [
             "",
             f"Still missing at budget `{budget}` (`python -m experiments.run {name} budget={budget}` "
@@ -338,7 +343,14 @@ def experiment_section(root: Path, name: str, budget: str, figures: list[str]) -
             left = 1 - (rec.steps_done / steps if rec and not rec.diverged else 0)
             eta = ""
             if v in rates:
-                eta = f"; ~{_minutes(steps * seeds * left / rates[v])} more at this budget's {v} rate"
+                work, slow, fast = steps * seeds * left, min(rates[v]), max(rates[v])
+                more, speed = _minutes(work / fast), f"{fast:,.0f}"
+                if len(rates[v]) > 1:
+                    upto = _minutes(work / slow)
+                    more = f"{more.removesuffix(' min')}-{upto}" if more.endswith("min") else f"{more}-{upto}"
+                    speed = f"{slow:,.0f}-{fast:,.0f}"
+                n = len(rates[v])
+                eta = f"; ~{more} more at this budget's {v} rates ({n} finished: {speed} env steps/s)"
             lines.append(f"- {RunSpec(g, v, budget, seeds if seeds > b.num_seeds else 0).name}: {state}{eta}")
     return lines + [""]
 

@@ -32,6 +32,43 @@ TINY = dict(
 )
 
 
+# What the scripts below share (each runs in its own 2-device process).
+SHARDS_PROLOGUE = """
+    import jax, jax.numpy as jnp, numpy as np
+    from jax.sharding import Mesh, PartitionSpec as P
+
+    def on_two_shards(step, args, sharded):
+        # step(*args)[0] on a 2-device mesh, args split where sharded[i]; each shard's result stacked
+        mesh = Mesh(np.asarray(jax.devices()[:2]), ("data",))
+        def on_shard(*a):
+            return jax.tree.map(lambda v: v[None], step(*a)[0])
+        specs = tuple(P("data") if s else P() for s in sharded)
+        f = jax.shard_map(on_shard, mesh=mesh, in_specs=specs, out_specs=P("data"), check_vma=False)
+        return jax.jit(f)(*args)
+
+    def compare(got, whole):
+        # the worst gap of either shard from the whole batch's result, and whether the shards agree
+        g, w = jax.tree.leaves(got), jax.tree.leaves(whole)
+        err = max(float(jnp.max(jnp.abs(x[i] - y))) for x, y in zip(g, w) for i in range(2))
+        return f"{err:.3g}", all(bool(jnp.all(x[0] == x[1])) for x in g)
+
+    def replicas_equal(tree):
+        # every leaf the same on both devices, bit for bit: one set of parameters
+        return all(np.array_equal(*[np.asarray(x.data) for x in leaf.addressable_shards])
+                   for leaf in jax.tree.leaves(tree))
+
+    def resumes_exactly(driver, s, host):
+        # halfway through, to the host and back, to the end: the straight run's numbers
+        c = driver.initial(s)
+        for _ in range(s.trainer.shape.num_chunks // 2):
+            c, _ = driver.step(s, c)
+        c = driver.Carry(driver.from_host(s.layout, driver.to_host(s.layout, c.state)), c.chunk)
+        c = driver.drive(s, c)
+        pairs = zip(jax.tree.leaves(driver.to_host(s.layout, c.state)), jax.tree.leaves(host))
+        return all(np.array_equal(x, y) for x, y in pairs)
+"""
+
+
 def run_script(code: str, devices: int = 2, timeout: int = 600) -> list[str]:
     env = cli_env(devices=devices)
     out = subprocess.run(
@@ -41,9 +78,11 @@ def run_script(code: str, devices: int = 2, timeout: int = 600) -> list[str]:
     return out.stdout.strip().splitlines()
 
 
+def run_with_helpers(code: str) -> list[str]:
+    return run_script(SHARDS_PROLOGUE + code)
+
+
 UPDATE_ON_SHARDS = """
-    import jax, jax.numpy as jnp, numpy as np
-    from jax.sharding import Mesh, PartitionSpec as P
     from lfjax.agents import make_agent
     from lfjax.config import make_config
     from lfjax.envs import make_env
@@ -51,7 +90,6 @@ UPDATE_ON_SHARDS = """
 
     base = dict(env="breakout", preset="cpu", layers=(8, 6, 6), dqn_layers=(16, 16), batch_size=16,
                 num_envs=4, buffer_size=2000, max_grad_norm=1.0)
-    mesh = Mesh(np.asarray(jax.devices()[:2]), ("data",))
     for agent, extra in (("lf", {}), ("lf", dict(layer_update="vmap")), ("ad", {}), ("dqn", {})):
         env = make_env("breakout", 0.1, 0)
         one = make_agent(make_config(base, agent=agent, **extra), env)
@@ -72,29 +110,18 @@ UPDATE_ON_SHARDS = """
         whole, _, _ = one.update(params, target, one.init_opt(params), batch)
         for shards in (2, 1):  # 1: the same split without the all-reduce (must differ)
             ag = make_agent(make_config(base, agent=agent, data_shards=shards, **extra), env)
-            def on_shard(p, t, o, bt, ag=ag):  # each shard's parameters, stacked to compare them
-                return jax.tree.map(lambda x: x[None], ag.update(p, t, o, bt)[0])
-
-            f = jax.jit(jax.shard_map(on_shard, mesh=mesh, in_specs=(P(), P(), P(), P("data")),
-                                      out_specs=P("data"), check_vma=False))
-            got = f(params, target, ag.init_opt(params), batch)
-            err = max(float(jnp.max(jnp.abs(g[i] - w))) for g, w in zip(jax.tree.leaves(got),
-                      jax.tree.leaves(whole)) for i in range(2))
-            same = all(bool(jnp.all(g[0] == g[1])) for g in jax.tree.leaves(got))
-            print(agent, extra.get("layer_update", "-"), shards, f"{err:.3g}", same)
+            got = on_two_shards(ag.update, (params, target, ag.init_opt(params), batch), (0, 0, 0, 1))
+            print(agent, extra.get("layer_update", "-"), shards, *compare(got, whole))
 """
 
 
 FIT_ON_SHARDS = """
-    import jax, jax.numpy as jnp, numpy as np
-    from jax.sharding import Mesh, PartitionSpec as P
     from lfjax.agents import make_agent
     from lfjax.config import make_config
     from lfjax.envs import make_env
 
     base = dict(env="breakout", preset="cpu", learner="pqn", layers=(8, 6, 6), dqn_layers=(16, 16),
                 num_envs=4, max_grad_norm=1.0)
-    mesh = Mesh(np.asarray(jax.devices()[:2]), ("data",))
     for agent, extra in (("lf", {}), ("lf", dict(layer_update="vmap")), ("lf", dict(layer_update="loop")),
                          ("ad", {}), ("dqn", {})):
         env = make_env("breakout", 0.1, 0)
@@ -109,17 +136,8 @@ FIT_ON_SHARDS = """
         whole, _, _ = one.fit(params, one.init_opt(params), obs, ctx, a, y)
         for shards in (2, 1):  # 1: the same split without the all-reduce (must differ)
             ag = make_agent(make_config(base, agent=agent, data_shards=shards, **extra), env)
-            def on_shard(p, o, x, c, a, y, ag=ag):
-                return jax.tree.map(lambda v: v[None], ag.fit(p, o, x, c, a, y)[0])
-
-            data = P("data")
-            f = jax.jit(jax.shard_map(on_shard, mesh=mesh, in_specs=(P(), P(), data, data, data, data),
-                                      out_specs=data, check_vma=False))
-            got = f(params, ag.init_opt(params), obs, ctx, a, y)
-            err = max(float(jnp.max(jnp.abs(g[i] - w))) for g, w in zip(jax.tree.leaves(got),
-                      jax.tree.leaves(whole)) for i in range(2))
-            same = all(bool(jnp.all(g[0] == g[1])) for g in jax.tree.leaves(got))
-            print(agent, extra.get("layer_update", "-"), shards, f"{err:.3g}", same)
+            got = on_two_shards(ag.fit, (params, ag.init_opt(params), obs, ctx, a, y), (0, 0, 1, 1, 1, 1))
+            print(agent, extra.get("layer_update", "-"), shards, *compare(got, whole))
 """
 
 
@@ -127,7 +145,7 @@ def test_a_pqn_fit_on_two_shards_is_the_whole_minibatchs_fit():
     # learner=pqn's step (Agent.fit): the shards' parts of a minibatch take the whole one's step
     # (one step of RAdam at lr 5e-4 moves a parameter ~1e-4 or less: hence the bounds,
     # measured 4e-10..4e-9 with the all-reduce and 3e-5..2e-4 without)
-    rows = [line.split() for line in run_script(FIT_ON_SHARDS)]
+    rows = [line.split() for line in run_with_helpers(FIT_ON_SHARDS)]
     assert len(rows) == 10
     for agent, layout, shards, err, same in rows:
         if shards == "2":
@@ -137,7 +155,7 @@ def test_a_pqn_fit_on_two_shards_is_the_whole_minibatchs_fit():
 
 
 def test_an_update_on_two_shards_is_the_whole_batchs_update():
-    rows = [line.split() for line in run_script(UPDATE_ON_SHARDS)]
+    rows = [line.split() for line in run_with_helpers(UPDATE_ON_SHARDS)]
     assert len(rows) == 8
     for agent, layout, shards, err, same in rows:
         if shards == "2":  # the shards' mean gradient is the whole batch's: the same step, on both
@@ -147,7 +165,6 @@ def test_an_update_on_two_shards_is_the_whole_batchs_update():
 
 
 DRIVEN = """
-    import jax, numpy as np
     from lfjax.config import make_config
     from lfjax.drivers import driver
 
@@ -158,25 +175,16 @@ DRIVEN = """
     host = driver.to_host(s.layout, straight.state)
     print("envs", host.obs.shape[1], "replay", host.buffer_state.data.obs.shape[2])
     print("env_steps", int(host.env_steps[0]), s.trainer.shape.total_steps)
-    # one set of parameters: every leaf the same on both devices, bit for bit
-    leaves = jax.tree.leaves(straight.state.params)
-    print("replicas_equal", all(np.array_equal(*[np.asarray(x.data) for x in l.addressable_shards]) for l in leaves))
+    print("replicas_equal", replicas_equal(straight.state.params))
     # the two shards' envs are their own (their keys folded with the shard's index)
     obs = np.asarray(host.buffer_state.data.obs)
     print("shards_differ", not np.array_equal(obs[:, :, :2], obs[:, :, 2:]))
-    # resume: halfway through, to the host and back, to the end: the straight run's numbers
-    c = driver.initial(s)
-    for _ in range(s.trainer.shape.num_chunks // 2):
-        c, _ = driver.step(s, c)
-    c = driver.Carry(driver.from_host(s.layout, driver.to_host(s.layout, c.state)), c.chunk)
-    c = driver.drive(s, c)
-    a, b = jax.tree.leaves(driver.to_host(s.layout, c.state)), jax.tree.leaves(host)
-    print("resume_exact", all(np.array_equal(x, y) for x, y in zip(a, b)))
+    print("resume_exact", resumes_exactly(driver, s, host))
 """
 
 
 def test_a_driven_run_on_two_shards_holds_one_set_of_parameters_and_resumes_exactly():
-    out = dict(line.split(" ", 1) for line in run_script(DRIVEN % (TINY,)))
+    out = dict(line.split(" ", 1) for line in run_with_helpers(DRIVEN % (TINY,)))
     assert out["mesh"] == "{'runs': 1, 'data': 2}"
     assert out["envs"].split() == ["4", "replay", "4"]  # the host sees the run's 4 envs, whole
     steps, total = out["env_steps"].split()
@@ -184,6 +192,33 @@ def test_a_driven_run_on_two_shards_holds_one_set_of_parameters_and_resumes_exac
     assert out["replicas_equal"] == "True"
     assert out["shards_differ"] == "True"
     assert out["resume_exact"] == "True"
+
+
+EVAL_ON_SHARDS = """
+    from lfjax.config import make_config
+    from lfjax.drivers import driver
+    from lfjax.learners.trainer import make_trainer, split_run_key
+
+    # CartPole: its random starts give episodes of their own lengths (an untrained Breakout policy's last 6 steps each)
+    for n in (4, 3):  # 3: the second shard's last episode is played and dropped
+        s = driver.setup(make_config(%r, env="cartpole", eval_episodes=n, eval_max_steps=60, data_shards=2))
+        c = driver.initial(s)
+        got = driver.evaluate(s, c)
+        # shard i's part: the one-device evaluation of ceil(n / 2) episodes on the key folded with i
+        one = make_trainer(make_config(%r, env="cartpole", eval_episodes=-(-n // 2), eval_max_steps=60))
+        params = jax.tree.map(lambda x: x[0], driver.to_host(s.layout, c.state).params)
+        _, k_eval = split_run_key(jax.random.wrap_key_data(np.asarray(s.key_data)[0]))
+        parts = [one.evaluate(params, jax.random.fold_in(k_eval, i)) for i in range(2)]
+        want = jax.tree.map(lambda *x: np.concatenate(x, axis=-1)[..., :n], *parts)
+        same = all(np.array_equal(g[0], w) for g, w in zip(got, want))
+        differ = not np.array_equal(parts[0].lengths, parts[1].lengths)
+        print(n, got.returns.shape[-1], got.greedy_returns.shape[-1], same, differ)
+"""
+
+
+def test_an_evaluation_on_two_shards_plays_each_shards_part_of_the_episodes():
+    rows = [line.split() for line in run_with_helpers(EVAL_ON_SHARDS % (TINY, TINY))]
+    assert rows == [["4", "4", "4", "True", "True"], ["3", "3", "3", "True", "True"]]
 
 
 PQN = dict(
@@ -201,7 +236,6 @@ PQN = dict(
 )
 
 PQN_DRIVEN = """
-    import jax, numpy as np
     from lfjax.config import make_config
     from lfjax.drivers import driver
 
@@ -209,23 +243,16 @@ PQN_DRIVEN = """
         s = driver.setup(make_config(%r, agent=agent, data_shards=2))
         straight = driver.drive(s, driver.initial(s))
         host = driver.to_host(s.layout, straight.state)
-        leaves = jax.tree.leaves(straight.state.params)
-        equal = all(np.array_equal(*[np.asarray(x.data) for x in l.addressable_shards]) for l in leaves)
         obs = np.asarray(host.obs)  # [runs, envs, ...]: the two shards' envs are their own
         differ = not np.array_equal(obs[:, :8], obs[:, 8:])
-        c = driver.initial(s)
-        for _ in range(s.trainer.shape.num_chunks // 2):
-            c, _ = driver.step(s, c)
-        c = driver.Carry(driver.from_host(s.layout, driver.to_host(s.layout, c.state)), c.chunk)
-        c = driver.drive(s, c)
-        exact = all(np.array_equal(x, y) for x, y in zip(jax.tree.leaves(driver.to_host(s.layout, c.state)),
-                                                         jax.tree.leaves(host)))
-        print(agent, obs.shape[1], int(host.env_steps[0]) == s.trainer.shape.total_steps, equal, differ, exact)
+        steps = int(host.env_steps[0]) == s.trainer.shape.total_steps
+        exact = resumes_exactly(driver, s, host)
+        print(agent, obs.shape[1], steps, replicas_equal(straight.state.params), differ, exact)
 """
 
 
 def test_a_pqn_run_on_two_shards_holds_one_set_of_parameters_and_resumes_exactly():
-    rows = [line.split() for line in run_script(PQN_DRIVEN % (PQN,))]
+    rows = [line.split() for line in run_with_helpers(PQN_DRIVEN % (PQN,))]
     assert [r[0] for r in rows] == ["lf", "ad", "dqn"]
     for agent, envs, steps, equal, differ, exact in rows:
         assert envs == "16" and steps == "True", (agent, envs, steps)  # the host sees the run, whole

@@ -396,12 +396,11 @@ class EvalCarry(NamedTuple):
     key: jax.Array
 
 
-def eval_head(static: Static, params, weights: jax.Array, epsilon: jax.Array, key: jax.Array):
-    """``eval_episodes`` (N) episodes, one per env, epsilon-greedy on the head
+def eval_head(static: Static, params, weights: jax.Array, epsilon: jax.Array, key: jax.Array, n_eval: int):
+    """``n_eval`` (N) episodes, one per env, epsilon-greedy on the head
     ``weights [C]``, until all ended or one reached ``eval_max_steps``:
     ``(returns [N], lengths [N], capped [N])``, capped where it had not ended."""
     cfg = static.cfg
-    n_eval = cfg.eval_episodes
     chex.assert_shape(weights, (static.agent.num_cells,))
     k_reset, k_loop = jax.random.split(key)
     obs, env_state = envs.reset(static.env, k_reset, n_eval)
@@ -451,10 +450,19 @@ def evaluate(static: Static, params, key: jax.Array) -> EvalResult:
     ws = jnp.concatenate([heads, heads[:1]])
     eps = jnp.concatenate([jnp.full((num_heads,), static.cfg.eval_epsilon, jnp.float32), jnp.zeros((1,), jnp.float32)])
 
-    def one_head(w, e, k):
-        return eval_head(static, params, w, e, k)
+    # Data shards: each plays its part of the episodes (ceil(N / shards), its own dice),
+    # and one all-gather joins them; every shard playing all N was the same work twice.
+    n_eval = static.cfg.eval_episodes
+    n_local = -(-n_eval // static.cfg.data_shards)
 
-    ret, length, capped = jax.vmap(one_head, in_axes=(0, 0, None))(ws, eps, key)
+    def one_head(w, e, k):
+        return eval_head(static, params, w, e, k, n_local)
+
+    ret, length, capped = jax.vmap(one_head, in_axes=(0, 0, None))(ws, eps, local_key(static, key))
+    if sharded(static):
+        every = gather_shards(static, (ret, length, capped.astype(jnp.int32)))  # [shards, heads + 1, n_local]
+        ret, length, capped = (jnp.moveaxis(x, 0, 1).reshape(x.shape[1], -1)[:, :n_eval] for x in every)
+        capped = capped.astype(bool)
     return EvalResult(
         returns=ret[:-1], lengths=length[:-1], capped=capped[:-1], greedy_returns=ret[-1], greedy_capped=capped[-1]
     )
