@@ -240,9 +240,9 @@ print(json.dumps(bench_train(cfg, chunks=3)))
 QUICK_TRAIN = dict(total_steps=4000, learning_starts=1000, log_interval=1000, layers=(16, 16))
 
 
-def baseline_train(commit: str, env: str, tiny: dict) -> dict:
-    """LF's training row (its own cpu preset) at an earlier commit, from a temporary
-    git worktree, in a subprocess: the same sitting as today's row beside it."""
+def at_commit(commit: str, script: str, args: list[str]) -> tuple[str, dict]:
+    """``python -c script args`` with an earlier commit's lfjax (a temporary git
+    worktree, a subprocess): ``(its short sha, its last stdout line as JSON)``."""
     repo = Path(__file__).resolve().parent.parent
     with tempfile.TemporaryDirectory() as tmp:
         wt = Path(tmp) / "baseline"
@@ -254,7 +254,7 @@ def baseline_train(commit: str, env: str, tiny: dict) -> dict:
                 ["git", "-C", str(wt), "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=True
             ).stdout.strip()
             proc = subprocess.run(
-                [sys.executable, "-c", BASELINE_SCRIPT, env, json.dumps(tiny)],
+                [sys.executable, "-c", script, *args],
                 cwd=wt,
                 env=dict(os.environ, PYTHONPATH=str(wt)),
                 capture_output=True,
@@ -264,7 +264,13 @@ def baseline_train(commit: str, env: str, tiny: dict) -> dict:
         finally:
             subprocess.run(["git", "-C", str(repo), "worktree", "remove", "--force", str(wt)], capture_output=True)
     if proc.returncode != 0:
-        raise RuntimeError(f"baseline {commit} failed: {proc.stderr.strip().splitlines()[-1:]}")
-    row = json.loads(proc.stdout.strip().splitlines()[-1])
+        raise RuntimeError(f"{commit}: the script failed: {proc.stderr.strip().splitlines()[-1:]}")
+    return sha, json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def baseline_train(commit: str, env: str, tiny: dict) -> dict:
+    """LF's training row (its own cpu preset) at an earlier commit, from a temporary
+    git worktree, in a subprocess: the same sitting as today's row beside it."""
+    sha, row = at_commit(commit, BASELINE_SCRIPT, [env, json.dumps(tiny)])
     row.update(layer_update=f"fused @ {sha} (baseline)", baseline=sha)
     return row
