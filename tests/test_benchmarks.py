@@ -205,6 +205,28 @@ def test_commits_ab_runs_each_commit_the_baselines_way():
     assert out["env"] == "breakout" and len(runs) == 2 and all(x > 0 for x in runs)
 
 
+def test_eval_shards_times_a_finished_runs_evaluation_on_its_shards_and_on_one_device(tmp_path):
+    # the plumbing, not a speed: a tiny pqn run on 2 shards, its evaluation at HEAD on both
+    from tests.helpers import cli_check, cli_env, cli_train
+
+    run = [f"out={tmp_path / 'run'}", "env=breakout", "learner=pqn", "total_steps=4096", "num_envs=16"]
+    run += ["rollout_steps=8", "num_minibatches=4", "layers=[8,6,6]", "eval_episodes=4", "progress=false"]
+    cli_check(cli_train([*run, "data_shards=2"], cli_env()))
+    res = subprocess.run(
+        [sys.executable, "-m", "benchmarks.eval_shards", str(tmp_path / "run"), "--rounds", "1", "--repeats", "1"]
+        + ["--one-device"],
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
+    assert res.returncode == 0, res.stderr[-2000:]
+    out = json.loads(res.stdout.strip().splitlines()[-1])
+    assert set(out["rounds"]) == {"HEAD on 2", "HEAD on 1"}
+    for key, (row,) in out["rounds"].items():
+        assert row["data_shards"] == int(key[-1]) and row["episodes"] == 4 and row["heads"] == 6, row
+        assert len(row["eval_s"]) == 1 and out["eval_s_median"][key] > 0
+
+
 def test_host_env_times_the_experiments_run_on_both_envs():
     """The configs benchmarks.host_env times: the numpy-minatar experiment's, on each env,
     alike in everything else; acting rows time warm-up chunks only; ratios are numpy's

@@ -396,11 +396,12 @@ class EvalCarry(NamedTuple):
     key: jax.Array
 
 
-def eval_head(static: Static, params, weights: jax.Array, epsilon: jax.Array, key: jax.Array, n_eval: int):
-    """``n_eval`` (N) episodes, one per env, epsilon-greedy on the head
-    ``weights [C]``, until all ended or one reached ``eval_max_steps``:
+def eval_head(static: Static, params, weights: jax.Array, epsilon: jax.Array, key: jax.Array, n_eval=None):
+    """``n_eval`` (N; default ``eval_episodes``) episodes, one per env, epsilon-greedy on
+    the head ``weights [C]``, until all ended or one reached ``eval_max_steps``:
     ``(returns [N], lengths [N], capped [N])``, capped where it had not ended."""
     cfg = static.cfg
+    n_eval = cfg.eval_episodes if n_eval is None else n_eval
     chex.assert_shape(weights, (static.agent.num_cells,))
     k_reset, k_loop = jax.random.split(key)
     obs, env_state = envs.reset(static.env, k_reset, n_eval)
