@@ -37,7 +37,7 @@ from lfjax.config import make_config
 from lfjax.drivers import driver
 from lfjax.io.policy import load_params
 cfg, _, params = load_params(out)
-s = driver.setup(make_config(cfg.to_dict(), data_shards=shards) if shards == 1 else cfg)
+s = driver.setup(make_config(cfg.to_dict(), data_shards=shards))
 host = driver.to_host(s.layout, driver.initial(s).state)
 c = driver.Carry(driver.from_host(s.layout, host._replace(params=jax.tree.map(np.asarray, params))), 0)
 t0 = time.perf_counter()

@@ -343,13 +343,11 @@ def experiment_section(root: Path, name: str, budget: str, figures: list[str]) -
             left = 1 - (rec.steps_done / steps if rec and not rec.diverged else 0)
             eta = ""
             if v in rates:
-                work, slow, fast = steps * seeds * left, min(rates[v]), max(rates[v])
+                work, slow, fast, n = steps * seeds * left, min(rates[v]), max(rates[v]), len(rates[v])
                 more, speed = _minutes(work / fast), f"{fast:,.0f}"
-                if len(rates[v]) > 1:
-                    upto = _minutes(work / slow)
-                    more = f"{more.removesuffix(' min')}-{upto}" if more.endswith("min") else f"{more}-{upto}"
+                if n > 1:  # "82-105 min"
+                    more = f"{more.removesuffix(' min')}-{_minutes(work / slow)}"
                     speed = f"{slow:,.0f}-{fast:,.0f}"
-                n = len(rates[v])
                 eta = f"; ~{more} more at this budget's {v} rates ({n} finished: {speed} env steps/s)"
             lines.append(f"- {RunSpec(g, v, budget, seeds if seeds > b.num_seeds else 0).name}: {state}{eta}")
     return lines + [""]
