@@ -40,7 +40,15 @@ from lfjax.drivers.driver import check_finite
 from lfjax.drivers.sharding import initialize_from_env, resolve_data_shards
 from lfjax.envs import make_env
 from lfjax.errors import Diverged
-from lfjax.io.store import EvalWriter, MetricsWriter, _mean, atomic_write_text, summarize_grid, train_returns
+from lfjax.io.store import (
+    ClockWriter,
+    EvalWriter,
+    MetricsWriter,
+    _mean,
+    atomic_write_text,
+    summarize_grid,
+    train_returns,
+)
 from lfjax.io.tb import TensorBoardWriter, summary_writer_class
 from lfjax.merge import merge, missing_shards
 
@@ -151,7 +159,7 @@ def interrupted_line(out: Path, saved: bool) -> str:
 
 def cli_hooks(s: driver.Setup, out: Path, pdir: Path, start: int, resume: bool) -> driver.Hooks:
     """The CLI's hooks between chunks: ``metrics.csv`` (and TensorBoard), checkpoints,
-    the progress bar, the divergence guard, and a line on stderr after an interrupt."""
+    ``clock.csv``, the progress bar, the divergence guard, and a line on stderr after an interrupt."""
     cfg, shape = s.cfg, s.trainer.shape
     resume_step = start * shape.chunk_steps if resume else None
     tb = None
@@ -171,6 +179,7 @@ def cli_hooks(s: driver.Setup, out: Path, pdir: Path, start: int, resume: bool) 
         checkpoints=driver.checkpoints(cfg, s.trainer, pdir),
         evals=evals,
         progress=driver.Progress(s, start, cfg.progress),
+        clock=ClockWriter(pdir / "clock.csv"),
         interrupted=lambda carry: print(interrupted_line(out, carry is not None), file=sys.stderr),
     )
 

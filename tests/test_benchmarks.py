@@ -5,6 +5,8 @@ import os
 import subprocess
 import sys
 
+from benchmarks import clock
+
 
 def test_throughput_quick(tmp_path):
     # Only that every row is made and rendered is checked here, never a speed: XLA's
@@ -287,3 +289,23 @@ def test_seaquest_ab_times_both_games():
         assert envs.make_env("seaquest").env._env._env.__class__.__name__ == "MinSeaquest"
     assert envs.make_env("seaquest").env._env._env.__class__.__name__ == "CompactSeaquest"
     assert seaquest_ab.training_cfg("pqn").learner == "pqn" and seaquest_ab.training_cfg("replay").env == "seaquest"
+
+
+def test_clock_reads_each_sittings_chunk_speeds_without_the_evaluations(tmp_path):
+    # 2 runs per chunk of 100 env steps; sitting 1: chunks of 10 s (the first 30 s of
+    # compile), one with 5 s of evaluation in it; sitting 2 resumed at 200, chunks of 20 s
+    rows = "".join(f"{s},{e}\n" for e in (100, 200) for s in (0, 1))
+    (tmp_path / "metrics.csv").write_text("seed,env_steps\n" + rows)
+    (tmp_path / "clock.csv").write_text(
+        "sitting,env_steps,seconds,eval_seconds\n"
+        "1,100,30.0,0.0\n1,200,40.0,0.0\n1,300,55.0,5.0\n1,400,65.0,5.0\n"
+        "2,300,12.0,0.0\n2,400,32.0,0.0\n"
+    )
+    res = clock.speed(tmp_path)
+    assert res["runs"] == 2
+    one, two = res["sittings"]["1"], res["sittings"]["2"]
+    assert one["first_chunk_s"] == 30.0 and one["chunks"] == 4 and one["to_env_steps"] == 400
+    assert one["env_steps_per_s_median"] == one["env_steps_per_s_min"] == one["env_steps_per_s_max"] == 20.0
+    assert one["env_steps_per_s_after_first"] == 20.0  # 600 env steps in 30 s of training
+    assert two["first_chunk_s"] == 12.0 and two["env_steps_per_s_median"] == 10.0
+    assert "sitting 2: 2 chunks to 400 env steps" in clock.line(res)

@@ -7,7 +7,7 @@ import pytest
 
 from lfjax import run as lfrun
 from lfjax.config import ConfigError, make_config
-from lfjax.io.store import read_evals
+from lfjax.io.store import read_clock, read_evals
 from tests.helpers import tiny_cfg
 
 # 2 seeds, 3000 steps in 30 chunks of 100 (4 envs); an evaluation every 10 chunks
@@ -75,6 +75,46 @@ def test_an_interrupted_run_resumes_to_the_same_evals(plain_and_evaluated, tmp_p
     for name in ("evals.csv", "metrics.csv"):
         with open(out / name) as a, open(root / "evaluated" / name) as b:
             assert list(csv.reader(a)) == list(csv.reader(b)), name
+
+
+def test_clock_csv_times_every_chunk_and_counts_the_evaluations_apart(plain_and_evaluated):
+    root, plain, evaluated, cfg = plain_and_evaluated
+    for name, summary in (("plain", plain), ("evaluated", evaluated)):
+        rows = read_clock(root / name / "clock.csv")
+        assert [r["env_steps"] for r in rows] == list(range(100, 3001, 100)), name  # every chunk, per run
+        assert {r["sitting"] for r in rows} == {1}
+        seconds = [r["seconds"] for r in rows]
+        assert seconds == sorted(seconds) and seconds[0] > 0
+        # the last chunk ends before the final evaluation: within the sitting's training clock
+        assert seconds[-1] == pytest.approx(summary["train_seconds"] + summary["eval_along_seconds"], abs=0.5)
+    along = [r["eval_seconds"] for r in read_clock(root / "evaluated" / "clock.csv")]
+    assert along[8] == 0 and along[9] > 0  # the first evaluation runs after chunk 10 (1000 steps)
+    assert along[-1] == pytest.approx(evaluated["eval_along_seconds"], abs=1e-3)
+    assert all(r["eval_seconds"] == 0 for r in read_clock(root / "plain" / "clock.csv"))
+
+
+def test_a_resumed_sitting_appends_its_own_clock_rows(tmp_path, monkeypatch):
+    """Stopped after chunk 12 (its checkpoint at 10, so 11 and 12 are redone), resumed:
+    the first sitting's rows stay, the second's start again after the checkpoint."""
+    out = tmp_path / "run"
+    cfg = tiny_cfg(**TINY, out=str(out), checkpoint_every=1000)
+    real_write = lfrun.ClockWriter.write
+
+    def write_then_kill(self, env_steps, eval_seconds=0.0):
+        real_write(self, env_steps, eval_seconds)
+        if env_steps == 1200:
+            raise SystemExit("killed")  # not an interrupt: no checkpoint at 1200, as after a SIGKILL
+
+    monkeypatch.setattr(lfrun.ClockWriter, "write", write_then_kill)
+    with pytest.raises(SystemExit):
+        lfrun.run(cfg, lfrun.prepare_out_dir(cfg))
+    monkeypatch.undo()
+    lfrun.run(make_config(json.loads((out / "config.json").read_text())), out, resume=True)
+    rows = read_clock(out / "clock.csv")
+    first = [r["env_steps"] for r in rows if r["sitting"] == 1]
+    second = [r["env_steps"] for r in rows if r["sitting"] == 2]
+    assert first == list(range(100, 1201, 100))
+    assert second == list(range(1100, 3001, 100))
 
 
 def test_a_negative_eval_every_is_a_one_line_error():

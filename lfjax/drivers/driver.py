@@ -347,6 +347,9 @@ class Hooks(NamedTuple):
     rows: Any = None  # .write(metrics, labels) after each chunk, .close(): lfjax.io.store.MetricsWriter
     checkpoints: Checkpoints | None = None
     evals: Evals | None = None  # after the checkpoint: an interrupt inside an evaluation loses no state
+    # .write(env steps, evaluation seconds so far) once a chunk's rows, checkpoint and
+    # evaluation are done: lfjax.io.store.ClockWriter
+    clock: Any = None
     progress: Progress | None = None
     # after an interrupt, once what could be saved is saved: the carry whose state
     # was checkpointed, or None when the interrupt came inside a chunk's call (state consumed)
@@ -423,6 +426,9 @@ def drive(s: Setup, carry: Carry, hooks: Hooks | None = None) -> Carry:
                     save_checkpoint(s.cfg, ck.pdir, to_host(s.layout, carry.state), carry.chunk)
                 if hooks.evals is not None and hooks.evals.due(s, carry.chunk):
                     hooks.evals.run(s, carry)
+                if hooks.clock is not None:
+                    along = hooks.evals.seconds if hooks.evals is not None else 0.0
+                    hooks.clock.write(carry.chunk * shape.chunk_steps, along)
                 if hooks.progress is not None:
                     hooks.progress.update(m)
     except KeyboardInterrupt:

@@ -4,6 +4,7 @@
   (runs on the leading axis), what :mod:`lfjax.io.policy` loads;
 - ``checkpoint/state.msgpack``: the whole training state, what resume reads;
 - ``metrics.csv``: one row per (run, chunk);
+- ``clock.csv``: when each chunk ended, one row per (sitting, chunk);
 - the per-grid-point summary of a sweep.
 
 The chunk driver (:mod:`lfjax.drivers.driver`), the CLI (:mod:`lfjax.run`), policy
@@ -16,6 +17,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import time
 from pathlib import Path
 
 import numpy as np
@@ -218,6 +220,43 @@ class MetricsWriter:
         self.f.close()
         if self.tensorboard is not None:
             self.tensorboard.close()
+
+
+class ClockWriter:
+    """``clock.csv``: the wall clock of a run's chunks, one row per chunk and sitting:
+    ``sitting`` (1, then one more per resume), ``env_steps`` (of each run, after the
+    chunk), ``seconds`` since this sitting's first chunk began (its compile, the
+    checkpoints and the evaluations along the run included) and ``eval_seconds``,
+    the part of them spent in those evaluations.
+
+    Apart from ``metrics.csv`` because a clock is not reproducible: the same seed
+    gives the same metrics file on every machine, and a different clock. Rows are
+    only appended, never trimmed on resume: chunks a resume redoes took real time,
+    and each sitting's rows are its own (``read_clock`` gives them back).
+    """
+
+    cols = ("sitting", "env_steps", "seconds", "eval_seconds")
+
+    def __init__(self, path: Path, clock=None):
+        """``clock``: seconds from some origin (``time.perf_counter``, the default)."""
+        self.path, self.clock = path, clock or time.perf_counter
+        old = read_clock(path) if path.exists() else []
+        self.sitting = max((r["sitting"] for r in old), default=0) + 1
+        if not old:
+            with open(path, "w", newline="") as f:
+                csv.writer(f).writerow(self.cols)
+        self.t0 = self.clock()
+
+    def write(self, env_steps: int, eval_seconds: float = 0.0) -> None:
+        row = [self.sitting, env_steps, round(self.clock() - self.t0, 3), round(eval_seconds, 3)]
+        with open(self.path, "a", newline="") as f:
+            csv.writer(f).writerow(row)
+
+
+def read_clock(path: Path) -> list[dict]:
+    """``clock.csv`` back as rows of ``{column: value}`` (numbers as numbers)."""
+    with open(path, newline="") as f:
+        return [{k: _number(v) for k, v in r.items()} for r in csv.DictReader(f)]
 
 
 class EvalWriter:
