@@ -146,6 +146,16 @@ SWEEPS = {
             "ad-cpu-eps500k-b32-te2": dict(
                 agent="ad", eps_fraction=0.5, batch_size=32, train_every=2, target_update_every=1000
             ),
+            # the matrix's asterix-lf (today's preset: scaled Q, epsilon over half the run; 0.8, at
+            # random, on all 3 seeds) at the AD reference's replay ratio: batch 512 every 2 env steps
+            # (256 samples per env step, 8x the preset's), a target copy every 1000 (500 updates per
+            # target period). lf-ref-ratio ran it before scaled Q and its bottom cell's Q ran away by
+            # 100k; with scaled Q (ref-ratio/lf-scaled-q) it stayed bounded to 150k, where Asterix
+            # cannot yet tell a learner. One seed: ~70-90 min alone, one session's lane; the matrix's
+            # three seeds all sit at 0.8-0.9, so one seed that leaves random is a signal
+            "lf-cpu-eps500k-ref-ratio": dict(
+                agent="lf", eps_fraction=0.5, batch_size=512, train_every=2, target_update_every=1000, num_seeds=1
+            ),
         },
         curve_at=(100_000, 200_000, 300_000, 400_000, 500_000, 600_000, 1_000_000),
     ),
