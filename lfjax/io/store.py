@@ -237,18 +237,17 @@ class ClockWriter:
 
     cols = ("sitting", "env_steps", "seconds", "eval_seconds")
 
-    def __init__(self, path: Path, clock=None):
-        """``clock``: seconds from some origin (``time.perf_counter``, the default)."""
-        self.path, self.clock = path, clock or time.perf_counter
+    def __init__(self, path: Path):
+        self.path = path
         old = read_clock(path) if path.exists() else []
         self.sitting = max((r["sitting"] for r in old), default=0) + 1
         if not old:
             with open(path, "w", newline="") as f:
                 csv.writer(f).writerow(self.cols)
-        self.t0 = self.clock()
+        self.t0 = time.perf_counter()
 
     def write(self, env_steps: int, eval_seconds: float = 0.0) -> None:
-        row = [self.sitting, env_steps, round(self.clock() - self.t0, 3), round(eval_seconds, 3)]
+        row = [self.sitting, env_steps, round(time.perf_counter() - self.t0, 3), round(eval_seconds, 3)]
         with open(self.path, "a", newline="") as f:
             csv.writer(f).writerow(row)
 
