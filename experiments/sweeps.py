@@ -187,6 +187,35 @@ SWEEPS = {
         },
         curve_at=(50_000, 100_000, 150_000),
     ),
+    "slow-anneal": Sweep(
+        "slow-anneal",
+        "Why the bottom cell's Q runs away under a long anneal at the AD reference's replay ratio on Asterix "
+        "(asterix/lf-cpu-eps500k-ref-ratio, the cpu preset: cell 0's mean Q 32 / 78 at 100k / 200k, h_norm "
+        "11 -> 127, the return at random; with epsilon at its floor by 35k, ref-ratio/lf-scaled-q held it at "
+        "~3.5): is it LF's, and does the reference's clipping or a Huber loss bound it? Each run replays the "
+        "first 150k steps of that run's epsilon (1.0 at 20k, falling 1.98e-6 per step: eps_end 0.703 over "
+        "150k), one seed.",
+        dict(
+            env="asterix",
+            agent="lf",
+            total_steps=150_000,
+            num_seeds=1,
+            checkpoint_every=50_000,
+            batch_size=512,
+            train_every=2,
+            target_update_every=1000,
+            eps_end=0.703,
+            eps_fraction=1.0,
+        ),
+        {
+            "lf-huber": dict(loss="huber"),  # each sample's gradient bounded, as the MinAtar DQN's
+            "lf-clip": dict(max_grad_norm=1.0),  # AD's per-cell clipping
+            "dqn": dict(agent="dqn", layer_norm=True),  # backprop through the matched MLP (LayerNorm), same ratio
+            "ad": dict(agent="ad"),  # the published cell (its cpu preset's widths)
+            "lf": dict(),  # the control: the 1M run's first 150k under this schedule
+        },
+        curve_at=(50_000, 100_000, 150_000),
+    ),
     "breakout": Sweep(
         "breakout",
         "The default run's game (python -m lfjax.train env=breakout: the cpu preset, 700k steps) with and "
