@@ -156,6 +156,12 @@ SWEEPS = {
             "lf-cpu-eps500k-ref-ratio": dict(
                 agent="lf", eps_fraction=0.5, batch_size=512, train_every=2, target_update_every=1000, num_seeds=1
             ),
+            # the same with epsilon at its floor by 120k (the base's 0.1): at the reference's ratio a
+            # long anneal runs the bottom cell's Q away (slow-anneal), a short one held it at ~3.5 to
+            # 150k (ref-ratio/lf-scaled-q); does the bounded cell then learn Asterix by 1M? One seed
+            "lf-cpu-eps100k-ref-ratio": dict(
+                agent="lf", batch_size=512, train_every=2, target_update_every=1000, num_seeds=1
+            ),
         },
         curve_at=(100_000, 200_000, 300_000, 400_000, 500_000, 600_000, 1_000_000),
     ),
