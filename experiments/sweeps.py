@@ -220,7 +220,7 @@ SWEEPS = {
             "ad": dict(agent="ad"),  # the published cell (its cpu preset's widths)
             "lf": dict(),  # the control: the 1M run's first 150k under this schedule
         },
-        curve_at=(50_000, 100_000, 150_000),
+        curve_at=(50_000, 100_000, 148_800),
     ),
     "breakout": Sweep(
         "breakout",
