@@ -502,7 +502,7 @@ def sweep_section(sweep: Sweep) -> list[str]:
     ]
     for run, over in sweep.runs.items():
         out = run_dir(sweep.name, run)
-        n = sweep.base.get("num_seeds", 1)
+        n = {**sweep.base, **over}.get("num_seeds", 1)  # a run may set its own
         status, tr, ev, gr, wall = "not run", "-", "-", "-", "-"
         if (out / "summary.json").is_file():
             s = json.loads((out / "summary.json").read_text())

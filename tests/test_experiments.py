@@ -402,7 +402,7 @@ def test_a_diagnostic_sweep_runs_skips_and_reports(tmp_path, monkeypatch, capsys
             eval_episodes=2,
             eval_max_steps=100,
         ),
-        {"a": dict(), "b": dict(lr=1e-3)},
+        {"a": dict(), "b": dict(lr=1e-3), "one": dict(num_seeds=1)},
     )
     monkeypatch.setattr(sweeps, "ROOT", tmp_path / "results")
     monkeypatch.setattr(sweeps, "MD", tmp_path / "SWEEPS.md")
@@ -413,7 +413,14 @@ def test_a_diagnostic_sweep_runs_skips_and_reports(tmp_path, monkeypatch, capsys
     cfg = json.loads((tmp_path / "results" / "tinysweep" / "b" / "config.json").read_text())
     assert cfg["lr"] == 1e-3 and cfg["layers"] == [8, 6]
     md = (tmp_path / "SWEEPS.md").read_text()
-    assert "| a | `` |" in md and "| b | `lr=0.001` |" in md and md.count("| done |") == 2
+    assert "| a | `` |" in md and "| b | `lr=0.001` |" in md and md.count("| done |") == 3
+    # a run with its own seed count is read with it: its curve and last Q are its metrics'
+    one = tmp_path / "results" / "tinysweep" / "one"
+    rows = [r for r in csv.DictReader(open(one / "metrics.csv"))]
+    assert {r["seed"] for r in rows} == {"0"}
+    q_last = " / ".join(f"{float(rows[-1][k]):.2f}" for k in sorted(rows[-1]) if k.startswith("q_mean_cell"))
+    curve = " / ".join(sweeps._curve(one, 1, sweeps._points(tiny)))
+    assert f"| one | `num_seeds=1` | {curve} |" in md and f"| {q_last} |" in md and "-" not in curve
     capsys.readouterr()
     assert sweeps.main(["tinysweep", "a"]) == 0  # done: skipped, not rerun
     assert "tinysweep/a: done" in capsys.readouterr().out
