@@ -2,6 +2,9 @@
 
     python -m benchmarks.clock OUT [OUT ...] [--json FILE]
 
+A multi-process run's OUT holds one clock per process (``process-<i>/``, which
+:mod:`lfjax.merge` leaves as they are): each is read as a run of its own.
+
 For each run directory (``lfjax.train``'s ``out``) and each of its sittings: the
 first chunk's seconds (its compile included), then the env steps per second
 (all the process's runs) of every later chunk, with the evaluations along the
@@ -22,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from lfjax.io.store import read_clock
+from lfjax.merge import shard_dirs
 
 
 def runs_per_chunk(out: Path, env_steps: int) -> int:
@@ -37,7 +41,11 @@ def sitting_speed(rows: list[dict], runs: int) -> dict:
     out = dict(chunks=len(rows), first_chunk_s=float(train[0]), to_env_steps=int(steps[-1]))
     if len(rows) < 2:
         return out
-    rate = np.diff(steps) * runs / np.diff(train)
+    dt = np.diff(train)
+    # clock.csv keeps milliseconds: a chunk that took less has no measurable rate
+    rate = np.diff(steps)[dt > 0] * runs / dt[dt > 0]
+    if rate.size == 0 or train[-1] <= train[0]:
+        return out
     p10, med, p90 = np.percentile(rate, [10, 50, 90])
     whole = (steps[-1] - steps[0]) * runs / (train[-1] - train[0])
     return dict(
@@ -81,10 +89,18 @@ def main(argv=None) -> int:
     ap.add_argument("outs", nargs="+", type=Path, help="run directories with a clock.csv")
     ap.add_argument("--json", default="", help="also write the results to this file")
     a = ap.parse_args(argv)
+    outs = []
     for out in a.outs:
-        if not (out / "clock.csv").is_file():
-            raise SystemExit(f"{out}: no clock.csv (lfjax.train writes one in every run directory)")
-    res = [speed(out) for out in a.outs]
+        shards = [d for d in shard_dirs(out) if (d / "clock.csv").is_file()]
+        if (out / "clock.csv").is_file():
+            outs.append(out)
+        elif shards:
+            outs += shards
+        else:
+            raise SystemExit(
+                f"{out}: no clock.csv, nor process-<i>/clock.csv (lfjax.train writes one in every run directory)"
+            )
+    res = [speed(out) for out in outs]
     for r in res:
         print(line(r))
     if a.json:

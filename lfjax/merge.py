@@ -2,8 +2,11 @@
 
 Under ``jax.distributed`` every process writes its own runs to
 ``DIR/process-<i>/`` (metrics.csv, summary.json, checkpoint/params.msgpack);
-this writes ``DIR/metrics.csv``, ``DIR/summary.json`` and
-``DIR/checkpoint/`` as a one-process run of the same runs would have.
+this writes ``DIR/metrics.csv``, ``DIR/summary.json``, ``DIR/checkpoint/``
+and, where the run evaluated along the way (``eval_every``), ``DIR/evals.csv``,
+as a one-process run of the same runs would have. Each shard keeps its own
+``clock.csv``: the processes' clocks are separate, so there is no one-process
+clock to write (``python -m benchmarks.clock DIR`` reads every shard's).
 Shards that live on other hosts must be copied into DIR first.
 """
 
@@ -14,7 +17,13 @@ import json
 import sys
 from pathlib import Path
 
+import jax
 import numpy as np
+from flax import serialization
+
+from lfjax.config import make_config
+from lfjax.hyper import sweep_points
+from lfjax.io.store import _atomic_write_bytes, _mean, atomic_write_text, summarize_grid
 
 # summary fields that are per run, concatenated in process (= run) order
 _PER_RUN = ("runs", "final_return", "train_return", "greedy_return")
@@ -29,11 +38,30 @@ def missing_shards(out: Path, num_processes: int) -> list[int]:
     return [i for i in range(num_processes) if i not in have]
 
 
+def merge_rows(shards: list[Path], name: str, dest: Path) -> None:
+    """The shards' ``name`` CSV files as one, in a one-process run's order.
+
+    A one-process run writes chunk-major (or point-major), then in run order; the
+    shards hold consecutive blocks of runs, so a stable sort on ``env_steps`` of
+    the shards' rows, concatenated in shard order, gives that order back.
+    """
+    header, rows = None, []
+    for d in shards:
+        with open(d / name, newline="") as f:
+            r = list(csv.reader(f))
+        if header is not None and r[0] != header:
+            raise SystemExit(f"error: {d / name}: columns {r[0]} differ from the first shard's {header}")
+        header = header or r[0]
+        rows += r[1:]
+    col = header.index("env_steps")
+    rows.sort(key=lambda row: int(row[col]))
+    with open(dest, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(header)
+        w.writerows(rows)
+
+
 def merge(out: Path) -> dict:
-    from flax import serialization
-
-    from lfjax.io.store import _atomic_write_bytes, _mean, atomic_write_text, summarize_grid
-
     out = Path(out)
     shards = shard_dirs(out)
     if not shards:
@@ -42,19 +70,13 @@ def merge(out: Path) -> dict:
     gone = missing_shards(out, n)
     if gone:
         raise SystemExit(f"error: {out}: shards of process(es) {gone} missing (no process-<i>/summary.json)")
-    # metrics: a one-process run writes chunk-major, then run order; shards are in run order
-    header, rows = None, []
-    for d in shards:
-        with open(d / "metrics.csv", newline="") as f:
-            r = list(csv.reader(f))
-        header = header or r[0]
-        rows += [(i, row) for i, row in enumerate(r[1:])]
-    col = header.index("env_steps")
-    rows.sort(key=lambda ir: int(ir[1][col]))  # stable: keeps shard order within a chunk
-    with open(out / "metrics.csv", "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(header)
-        w.writerows(row for _, row in rows)
+    merge_rows(shards, "metrics.csv", out / "metrics.csv")
+    evaluated = [(d / "evals.csv").is_file() for d in shards]
+    if any(evaluated):
+        if not all(evaluated):
+            lack = [d.name for d, e in zip(shards, evaluated, strict=True) if not e]
+            raise SystemExit(f"error: {out}: {', '.join(lack)} lack the evals.csv the other shards have")
+        merge_rows(shards, "evals.csv", out / "evals.csv")
     parts = [json.loads((d / "summary.json").read_text()) for d in shards]
     summary = dict(parts[0])
     for k in _PER_RUN:
@@ -70,16 +92,11 @@ def merge(out: Path) -> dict:
     for k in ("wall_seconds", "train_seconds", "eval_seconds"):
         summary[k] = max(p[k] for p in parts)
     if "sweep" in summary:
-        from lfjax.config import make_config
-        from lfjax.hyper import sweep_points
-
         points = sweep_points(make_config(json.loads((out / "config.json").read_text())))
         summary["sweep"] = summarize_grid(points, summary["runs"], summary["final_return"], summary["train_return"])
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=2))
     # parameters: runs on the leading axis, concatenated
     trees = [serialization.msgpack_restore((d / "checkpoint" / "params.msgpack").read_bytes()) for d in shards]
-    import jax
-
     merged = jax.tree.map(lambda *xs: np.concatenate(xs), *trees)
     (out / "checkpoint").mkdir(exist_ok=True)
     _atomic_write_bytes(out / "checkpoint" / "params.msgpack", serialization.msgpack_serialize(merged))

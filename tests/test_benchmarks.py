@@ -4,6 +4,9 @@ import json
 import os
 import subprocess
 import sys
+from pathlib import Path
+
+import pytest
 
 from benchmarks import clock
 
@@ -309,3 +312,26 @@ def test_clock_reads_each_sittings_chunk_speeds_without_the_evaluations(tmp_path
     assert one["env_steps_per_s_after_first"] == 20.0  # 600 env steps in 30 s of training
     assert two["first_chunk_s"] == 12.0 and two["env_steps_per_s_median"] == 10.0
     assert "sitting 2: 2 chunks to 400 env steps" in clock.line(res)
+
+
+def test_clock_reads_each_process_shard_and_skips_chunks_under_a_millisecond(tmp_path, capsys):
+    # a multi-process run: no clock.csv at the top, one per process-<i>/ (lfjax.merge keeps them)
+    for i, last in ((0, "300,15.0"), (1, "300,10.0")):
+        d = tmp_path / f"process-{i}"
+        d.mkdir()
+        (d / "metrics.csv").write_text("seed,env_steps\n0,100\n0,200\n0,300\n")
+        # the 200 -> 200.0005 chunk rounds to 0 s in clock.csv: no rate, not a division by zero
+        (d / "clock.csv").write_text(
+            f"sitting,env_steps,seconds,eval_seconds\n1,100,5.0,0.0\n1,200,10.0,0.0\n1,250,10.0,0.0\n1,{last},0.0\n"
+        )
+    assert clock.main([str(tmp_path), "--json", str(tmp_path / "c.json")]) == 0
+    res = json.loads((tmp_path / "c.json").read_text())
+    assert [Path(r["out"]).name for r in res] == ["process-0", "process-1"]
+    one, two = (r["sittings"]["1"] for r in res)
+    assert (one["env_steps_per_s_min"], one["env_steps_per_s_max"]) == (10.0, 20.0)  # 100 / 5 s, 50 / 5 s
+    assert one["env_steps_per_s_after_first"] == 20.0
+    assert two["env_steps_per_s_min"] == two["env_steps_per_s_max"] == 20.0  # only 100 -> 200 took time
+    assert two["env_steps_per_s_after_first"] == 40.0
+    assert "process-1 (1 runs)" in capsys.readouterr().out
+    with pytest.raises(SystemExit, match="no clock.csv, nor process-<i>/clock.csv"):
+        clock.main([str(tmp_path / "process-0" / "missing")])

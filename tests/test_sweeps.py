@@ -114,14 +114,19 @@ TINY = [
     "eval_max_steps=50",
     "progress=false",
 ]
-GRID = ["sweep.lr=[1e-3,3e-3]", "sweep.gamma=[0.9,0.99]", "num_seeds=4"]  # 2x2 grid x 4 seeds = 16 runs
+# 2x2 grid x 4 seeds = 16 runs, evaluated along the way (evals.csv: sharded and merged too)
+GRID = ["sweep.lr=[1e-3,3e-3]", "sweep.gamma=[0.9,0.99]", "num_seeds=4", "eval_every=800"]
 
 
 def _result(d):
     s = json.loads((d / "summary.json").read_text())
     with open(d / "metrics.csv") as f:
         rows = list(csv.DictReader(f))
-    return rows, s["final_return"], s["eval_return_per_head"], s["runs"]
+    evals = None
+    if (d / "evals.csv").is_file():
+        with open(d / "evals.csv") as f:
+            evals = list(csv.DictReader(f))
+    return rows, s["final_return"], s["eval_return_per_head"], s["runs"], evals
 
 
 FLOAT_COLS = ("loss", "q_mean", "h_norm")
@@ -197,6 +202,7 @@ def test_two_processes_on_loopback_equal_one_device(one_device, tmp_path):
     ]
     outs = [cli_check(p) for p in procs]
     assert "merged 2 shards" in outs[0]
+    assert (one_device / "evals.csv").is_file()  # so the comparison below covers the merged evals.csv
     for i in range(2):  # each process wrote its own shard: its 8 runs
         assert len(json.loads((d / f"process-{i}" / "summary.json").read_text())["final_return"]) == 8
     assert_same_result(d, one_device)
