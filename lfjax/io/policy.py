@@ -16,7 +16,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from lfjax.config import ConfigError, make_config
+from lfjax.hyper import run_grid, sweep_points
 from lfjax.io.store import FORMAT_VERSION, CheckpointError, restore_msgpack
+from lfjax.learners.trainer import make_trainer
 
 
 def _read_run(out_dir: str | Path):
@@ -40,15 +42,11 @@ def load_params(out_dir: str | Path):
     """(config, trainer, params with runs on the leading axis) of a finished run.
 
     A run is a seed; with a sweep, run ``point * num_seeds + seed``."""
-    from lfjax.learners.trainer import make_trainer
-
     out, cfg, meta = _read_run(out_dir)
     if meta.get("format_version") != FORMAT_VERSION:
         raise CheckpointError(
             f"checkpoint format_version={meta.get('format_version')}; this lfjax reads {FORMAT_VERSION}"
         )
-    from lfjax.hyper import run_grid
-
     trainer = make_trainer(cfg)
     num_runs = run_grid(cfg).num_runs
     shapes = jax.eval_shape(jax.vmap(trainer.agent.init), jax.random.split(jax.random.key(0), num_runs))
@@ -93,8 +91,6 @@ class Policy:
 
 def load(out_dir: str | Path, seed: int = 0, head: str = "act", point: int = 0) -> Policy:
     """The policy of ``seed`` (and, for a sweep, grid ``point``) of a finished run."""
-    from lfjax.hyper import sweep_points
-
     cfg, trainer, params = load_params(out_dir)
     if not 0 <= seed < cfg.num_seeds:
         raise ConfigError(f"seed={seed}: the run has seeds 0..{cfg.num_seeds - 1}")
