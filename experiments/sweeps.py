@@ -162,6 +162,17 @@ SWEEPS = {
             "lf-cpu-eps100k-ref-ratio": dict(
                 agent="lf", batch_size=512, train_every=2, target_update_every=1000, num_seeds=1
             ),
+            # AD's cell at the reference's ratio under the short anneal (its long one, slow-anneal/ad,
+            # ran every cell away by 90k): ~100 env steps/s alone, so a session's lane gives ~300k;
+            # the checkpoint every 100k keeps each finished 100k of a stopped run within its session
+            "ad-cpu-eps100k-ref-ratio": dict(
+                agent="ad",
+                batch_size=512,
+                train_every=2,
+                target_update_every=1000,
+                num_seeds=1,
+                checkpoint_every=100_000,
+            ),
         },
         curve_at=(100_000, 200_000, 300_000, 400_000, 500_000, 600_000, 1_000_000),
     ),
