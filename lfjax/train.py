@@ -15,10 +15,11 @@ if __name__ == "__main__":
     # the CPU's split into devices, before anything touches the XLA backend, and
     # importing gymnax (envs) does.
     from lfjax.config import ConfigError
-    from lfjax.drivers.sharding import initialize_from_env, split_cpu_for_data_shards
+    from lfjax.drivers.sharding import initialize_from_env, raise_collective_timeout, split_cpu_for_data_shards
     from lfjax.io.cache import enable_compile_cache
 
     try:
+        raise_collective_timeout()  # any run may split its devices (devices=, data_shards, hosts)
         initialize_from_env()
         split_cpu_for_data_shards(sys.argv[1:])
         enable_compile_cache()

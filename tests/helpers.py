@@ -8,6 +8,7 @@ import jax
 import jax.numpy as jnp
 
 from lfjax.config import make_config
+from lfjax.drivers.sharding import with_collective_timeout
 from lfjax.kernels.replay import Transition
 
 
@@ -53,7 +54,8 @@ def cli_env(devices=None, **extra):
     env = dict(os.environ, JAX_PLATFORMS="cpu", **extra)
     env.pop("XLA_FLAGS", None)  # also the suite's -O0 (conftest): these check float order as users compile
     if devices:
-        env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
+        # as lfjax's own split of the CPU does (drivers.sharding.split_cpu)
+        env["XLA_FLAGS"] = with_collective_timeout(f"--xla_force_host_platform_device_count={devices}")
     return env
 
 

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from lfjax.config import ConfigError, make_config, parse_overrides
-from lfjax.drivers.sharding import devices_for
+from lfjax.drivers.sharding import COLLECTIVE_TIMEOUT_S, devices_for, with_collective_timeout
 from lfjax.hyper import from_config, run_grid
 from lfjax.train import make_train, seed_keys
 from tests.helpers import cli_check, cli_env, cli_train, tiny_cfg
@@ -232,6 +232,7 @@ def test_split_cpu_before_the_backend_and_after_it(tmp_path):
         "from lfjax.drivers.sharding import split_cpu\n"
         "from lfjax.errors import ConfigError\n"
         "print(split_cpu(3))\n"
+        "import os\nprint(os.environ['XLA_FLAGS'])\n"
         "try:\n    split_cpu(2)\nexcept ConfigError as e:\n    print('error:', e)\n"
         "print(split_cpu(2, strict=False))\n"
     )
@@ -239,11 +240,22 @@ def test_split_cpu_before_the_backend_and_after_it(tmp_path):
     assert out.returncode == 0, out.stderr[-2000:]
     lines = out.stdout.strip().splitlines()
     assert lines[0] == "3"
-    assert lines[1] == (
+    assert lines[1] == f"--xla_cpu_collective_call_terminate_timeout_seconds={COLLECTIVE_TIMEOUT_S}"
+    assert lines[2] == (
         "error: cpu_devices=2: the XLA backend already started with 3 CPU device(s); "
         "split the CPU before anything runs on it"
     )
-    assert lines[2] == "3"
+    assert lines[3] == "3"
+
+
+def test_a_device_split_waits_longer_for_a_late_shard_than_xlas_40_s():
+    # a flag the user gave stands; otherwise it is added once, beside the others
+    flag = "--xla_cpu_collective_call_terminate_timeout_seconds"
+    assert with_collective_timeout("") == f"{flag}={COLLECTIVE_TIMEOUT_S}"
+    assert with_collective_timeout("--a=1") == f"--a=1 {flag}={COLLECTIVE_TIMEOUT_S}"
+    assert with_collective_timeout(f"--a=1 {flag}=5") == f"--a=1 {flag}=5"
+    assert with_collective_timeout(with_collective_timeout("")) == with_collective_timeout("")
+    assert COLLECTIVE_TIMEOUT_S > 40
 
 
 def test_experiments_reject_a_bad_cpu_devices(tmp_path):

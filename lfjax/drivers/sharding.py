@@ -50,6 +50,29 @@ def initialize_from_env() -> bool:
     return True
 
 
+# XLA CPU ends the process when a collective's participants have not all arrived
+# within 40 s. On a loaded 2-core machine one shard's thread has fallen that far
+# behind: CI aborted a 2-shard test script so twice (2026-12-17, 2026-12-19), each
+# time beside the suite's other worker. A shard that late still arrives, so a
+# device split waits this long instead; a true deadlock still ends the process.
+COLLECTIVE_TIMEOUT_S = 300
+_TIMEOUT_FLAG = "xla_cpu_collective_call_terminate_timeout_seconds"
+
+
+def with_collective_timeout(flags: str) -> str:
+    """``XLA_FLAGS`` text with XLA CPU's collective timeout at :data:`COLLECTIVE_TIMEOUT_S`
+    (one already given stands)."""
+    if _TIMEOUT_FLAG in flags:
+        return flags
+    return f"{flags} --{_TIMEOUT_FLAG}={COLLECTIVE_TIMEOUT_S}".strip()
+
+
+def raise_collective_timeout() -> None:
+    """This process's ``XLA_FLAGS`` through :func:`with_collective_timeout`: XLA reads
+    them when the backend starts, so only a call before that takes effect."""
+    os.environ["XLA_FLAGS"] = with_collective_timeout(os.environ.get("XLA_FLAGS", ""))
+
+
 def split_cpu(n: int, strict: bool = True) -> int:
     """Make this process's CPU ``n`` XLA devices; returns the devices now visible.
 
@@ -63,6 +86,8 @@ def split_cpu(n: int, strict: bool = True) -> int:
     """
     if n < 1:
         raise ConfigError(f"cpu_devices={n}: expected a positive count")
+    if n > 1:
+        raise_collective_timeout()
     if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
         try:
             jax.config.update("jax_num_cpu_devices", n)
