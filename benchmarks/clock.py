@@ -91,10 +91,9 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     outs = []
     for out in a.outs:
-        shards = [d for d in shard_dirs(out) if (d / "clock.csv").is_file()]
         if (out / "clock.csv").is_file():
             outs.append(out)
-        elif shards:
+        elif shards := [d for d in shard_dirs(out) if (d / "clock.csv").is_file()]:
             outs += shards
         else:
             raise SystemExit(

@@ -53,8 +53,9 @@ def initialize_from_env() -> bool:
 # XLA CPU ends the process when a collective's participants have not all arrived
 # within 40 s. On a loaded 2-core machine one shard's thread has fallen that far
 # behind: CI aborted a 2-shard test script so twice (2026-12-17, 2026-12-19), each
-# time beside the suite's other worker. A shard that late still arrives, so a
-# device split waits this long instead; a true deadlock still ends the process.
+# time beside the suite's other worker. A device split waits this long instead, which
+# covers a shard that is only late; a deadlock still ends the process (CI's next
+# abort, 2026-12-19, waited all 300 s: one is open, README Data shards).
 COLLECTIVE_TIMEOUT_S = 300
 _TIMEOUT_FLAG = "xla_cpu_collective_call_terminate_timeout_seconds"
 
