@@ -55,6 +55,18 @@ def test_drive_calls_the_hooks_per_chunk_and_equals_stepping(tiny):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
+def test_a_chunk_is_dispatched_only_once_the_one_before_has_finished():
+    # Stepping without looking at the results let XLA CPU queue programs until a
+    # data-sharded run deadlocked (driver.step); the train chunk is compiled first,
+    # so the second call's wait is the only thing that can make the first's metrics ready
+    s = driver.setup(tiny_cfg(**dict(TINY, total_steps=5000)))
+    carry, _ = driver.step(s, driver.warm_up(s, driver.initial(s)))
+    carry, first = driver.step(s, carry)
+    assert not all(x.is_ready() for x in jax.tree.leaves(first))  # the call itself does not wait
+    carry, _ = driver.step(s, carry)
+    assert all(x.is_ready() for x in jax.tree.leaves(first))
+
+
 def test_the_guard_stops_the_run_and_closes_the_rows(tiny):
     from lfjax.errors import Diverged
 

@@ -179,9 +179,18 @@ def step(s: Setup, carry: Carry) -> tuple[Carry, ChunkMetrics]:
 
     ``carry.state`` is consumed (donated): use the returned one. The metrics
     are sharded like the state (:func:`lfjax.drivers.sharding.local` for this process's rows).
+    It dispatches the chunk once the one before has finished, and returns without waiting.
     """
     c = carry.chunk
     chunk_fn = s.fns.warmup_chunk if c < s.trainer.shape.warmup_chunks else s.fns.train_chunk
+    # One chunk in flight. XLA CPU lets 32 programs per device wait to run; the 33rd's
+    # launch then holds one of its client's threads (as many as the cores, at least the
+    # devices) until a slot frees, and on data shards the thread one device's part of an
+    # earlier program needs to reach that program's all-reduce can be the one left: the
+    # other part waits at the rendezvous for ever (CI's aborts, 2026-12-17 and -19; the
+    # test scripts stepped without looking at a chunk's result). :func:`drive` waits on
+    # each chunk's metrics anyway, so this costs it nothing.
+    jax.block_until_ready(carry.state)
     state, m = chunk_fn(carry.state, c)
     return Carry(state, c + 1), m
 

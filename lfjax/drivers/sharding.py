@@ -51,11 +51,11 @@ def initialize_from_env() -> bool:
 
 
 # XLA CPU ends the process when a collective's participants have not all arrived
-# within 40 s. On a loaded 2-core machine one shard's thread has fallen that far
-# behind: CI aborted a 2-shard test script so twice (2026-12-17, 2026-12-19), each
-# time beside the suite's other worker. A device split waits this long instead, which
-# covers a shard that is only late; a deadlock still ends the process (CI's next
-# abort, 2026-12-19, waited all 300 s: one is open, README Data shards).
+# within 40 s. CI aborted a 2-shard test script so twice (2026-12-17, 2026-12-19),
+# each time beside the suite's other worker, read then as a shard fallen behind; a
+# device split waits this long instead, for a shard that is only late. The next abort
+# waited all 300 s: a deadlock, from XLA CPU's queue of programs, which driver.step
+# now keeps to one chunk (the earlier two were likely the same).
 COLLECTIVE_TIMEOUT_S = 300
 _TIMEOUT_FLAG = "xla_cpu_collective_call_terminate_timeout_seconds"
 
