@@ -335,3 +335,12 @@ def test_clock_reads_each_process_shard_and_skips_chunks_under_a_millisecond(tmp
     assert "process-1 (1 runs)" in capsys.readouterr().out
     with pytest.raises(SystemExit, match="no clock.csv, nor process-<i>/clock.csv"):
         clock.main([str(tmp_path / "process-0" / "missing")])
+
+
+def test_collective_queue_counts_a_trial_that_finishes_and_one_killed_as_hung(capsys):
+    from benchmarks import collective_queue
+
+    collective_queue.main(["--calls", "2", "--rounds", "1", "--trials", "1", "--timeout", "300"])
+    row = json.loads(capsys.readouterr().out)
+    assert row["calls"] == 2 and row["trials"] == 1 and row["hung"] == 0 and len(row["seconds"]) == 1
+    assert collective_queue.trial(2, 1, 0, timeout=0.01) is None  # not done in 10 ms: counted as hung
