@@ -13,6 +13,7 @@ Shards that live on other hosts must be copied into DIR first.
 from __future__ import annotations
 
 import csv
+import io
 import json
 import sys
 from pathlib import Path
@@ -23,7 +24,7 @@ from flax import serialization
 
 from lfjax.config import make_config
 from lfjax.hyper import sweep_points
-from lfjax.io.store import _atomic_write_bytes, _mean, atomic_write_text, summarize_grid
+from lfjax.io.store import _mean, atomic_write_bytes, atomic_write_text, summarize_grid
 
 # summary fields that are per run, concatenated in process (= run) order
 _PER_RUN = ("runs", "final_return", "train_return", "greedy_return")
@@ -55,10 +56,13 @@ def merge_rows(shards: list[Path], name: str, dest: Path) -> None:
         rows += r[1:]
     col = header.index("env_steps")
     rows.sort(key=lambda row: int(row[col]))
-    with open(dest, "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(header)
-        w.writerows(rows)
+    # Built whole, then swapped in: a merge that dies mid-write (disk full, a kill)
+    # leaves the previous file as it was rather than a truncated one.
+    buf = io.StringIO(newline="")
+    w = csv.writer(buf)
+    w.writerow(header)
+    w.writerows(rows)
+    atomic_write_text(dest, buf.getvalue())
 
 
 def merge(out: Path) -> dict:
@@ -99,7 +103,7 @@ def merge(out: Path) -> dict:
     trees = [serialization.msgpack_restore((d / "checkpoint" / "params.msgpack").read_bytes()) for d in shards]
     merged = jax.tree.map(lambda *xs: np.concatenate(xs), *trees)
     (out / "checkpoint").mkdir(exist_ok=True)
-    _atomic_write_bytes(out / "checkpoint" / "params.msgpack", serialization.msgpack_serialize(merged))
+    atomic_write_bytes(out / "checkpoint" / "params.msgpack", serialization.msgpack_serialize(merged))
     meta = json.loads((shards[0] / "checkpoint" / "meta.json").read_text())
     meta["runs"] = summary["runs"]
     atomic_write_text(out / "checkpoint" / "meta.json", json.dumps(meta, indent=2))

@@ -213,6 +213,38 @@ def test_two_processes_on_loopback_equal_one_device(one_device, tmp_path):
     assert pi.act(np.zeros(4, np.float32)) in (0, 1)
 
 
+def test_a_merge_that_dies_mid_write_leaves_the_csv_it_would_replace(tmp_path, monkeypatch):
+    from lfjax import merge
+
+    shards = []
+    for i, steps in enumerate(([100, 200], [100, 200])):
+        d = tmp_path / f"process-{i}"
+        d.mkdir()
+        (d / "metrics.csv").write_text("run,env_steps\n" + "".join(f"{i},{s}\n" for s in steps))
+        shards.append(d)
+    dest = tmp_path / "metrics.csv"
+    merge.merge_rows(shards, "metrics.csv", dest)
+    assert [r[0] for r in csv.reader(dest.open())] == ["run", "0", "1", "0", "1"]
+    before = dest.read_bytes()
+
+    real_writer = csv.writer
+
+    class DiesAfterHeader:
+        def __init__(self, f):
+            self.w = real_writer(f)
+
+        def writerow(self, row):
+            self.w.writerow(row)
+
+        def writerows(self, rows):
+            raise OSError("no space left on device")
+
+    monkeypatch.setattr(merge.csv, "writer", DiesAfterHeader)
+    with pytest.raises(OSError, match="no space"):
+        merge.merge_rows(shards, "metrics.csv", dest)
+    assert dest.read_bytes() == before
+
+
 def test_partial_multiprocess_env_is_an_error(tmp_path):
     p = cli_train([*TINY, f"out={tmp_path}"], cli_env(LFJAX_COORDINATOR="127.0.0.1:1"))
     _, err = p.communicate(timeout=120)

@@ -28,7 +28,7 @@ from lfjax.config import Config, ConfigError
 FORMAT_VERSION = 2
 
 
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
+def atomic_write_bytes(path: Path, data: bytes) -> None:
     tmp = path.with_name(path.name + ".tmp")
     with open(tmp, "wb") as f:
         f.write(data)
@@ -38,7 +38,7 @@ def _atomic_write_bytes(path: Path, data: bytes) -> None:
 
 
 def atomic_write_text(path: Path, text: str) -> None:
-    _atomic_write_bytes(path, text.encode())
+    atomic_write_bytes(path, text.encode())
 
 
 # ---------------------------------------------------------------------------
@@ -72,7 +72,7 @@ def save_params(out: Path, params, cfg: Config, trainer, labels: list[dict]) -> 
 
     ck = out / "checkpoint"
     ck.mkdir(exist_ok=True)
-    _atomic_write_bytes(ck / "params.msgpack", serialization.to_bytes(params))
+    atomic_write_bytes(ck / "params.msgpack", serialization.to_bytes(params))
     meta = dict(
         format_version=FORMAT_VERSION,
         env=cfg.env,
@@ -97,7 +97,7 @@ def save_state(out: Path, host, chunk: int) -> None:
 
     payload = {"format_version": FORMAT_VERSION, "chunk": chunk, "state": host}
     (out / "checkpoint").mkdir(exist_ok=True)
-    _atomic_write_bytes(out / "checkpoint" / "state.msgpack", serialization.to_bytes(payload))
+    atomic_write_bytes(out / "checkpoint" / "state.msgpack", serialization.to_bytes(payload))
 
 
 def load_state(out: Path, host_template):
@@ -139,7 +139,7 @@ def _upgrade_checkpoint(path: Path, host_template) -> None:
         changed = True
     changed |= _trim_entity_buffers(state, serialization.to_state_dict(host_template))
     if changed:
-        _atomic_write_bytes(path, serialization.msgpack_serialize(raw))
+        atomic_write_bytes(path, serialization.msgpack_serialize(raw))
 
 
 def _trim_entity_buffers(saved: dict, template: dict) -> bool:
