@@ -39,6 +39,7 @@ CHOICES = {
     "layer_update": ("vmap", "loop", "fused"),
     "learner": ("replay", "pqn"),
     "lr_decay": ("none", "linear"),
+    "matmul_dtype": ("float32", "bfloat16"),  # lfjax.kernels.dense.OPERAND_DTYPES
 }
 
 
@@ -79,6 +80,10 @@ class Config:
     # optimiser state per cell at its own shapes (all three: same numbers)
     layer_update: str = "vmap"
     dqn_layers: tuple[int, ...] = ()  # empty: widths matched to the LF net
+    # the operands of every network's matrix products (lfjax.kernels.dense): bfloat16
+    # rounds both to bfloat16 and sums in float32; parameters, activations and the
+    # optimiser stay float32. Changes the numbers (to bfloat16 rounding, not float's)
+    matmul_dtype: str = "float32"
     # ---- learning ----------------------------------------------------------
     optimizer: str = "adam"
     lr: float = 1e-4

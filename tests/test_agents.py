@@ -174,3 +174,24 @@ def test_heads_share_evaluation_episodes():
     names = ("act", "cell0", "cell1", "mean0-1")
     ret = np.asarray(out.eval.returns)
     np.testing.assert_array_equal(ret[names.index("act")], ret[names.index("cell1")])
+
+
+@pytest.mark.parametrize("agent", ["lf", "ad", "dqn", "dqn_minatar"])
+def test_bfloat16_matmuls_take_the_float32_step_to_bfloat16_rounding(agent):
+    env = envs.make_env("breakout")
+    steps = {}
+    for dtype in ("float32", "bfloat16"):
+        cfg = tiny_cfg(agent=agent, env="breakout", layers=(16, 8), matmul_dtype=dtype, lr=1e-3)
+        a = make_agent(cfg, env)
+        params = a.init(jax.random.key(0))
+        ctx = (a.num_cells, max(cfg.layers)) if a.context_shape else None
+        batch = random_batch(jax.random.key(1), 16, a.seq_len, env.obs_dim, env.num_actions, ctx)
+        batch = batch._replace(obs=jnp.abs(batch.obs), next_obs=jnp.abs(batch.next_obs))
+        new, _, m = jax.jit(a.update)(params, params, a.init_opt(params), batch)
+        assert np.all(np.isfinite(np.asarray(m.loss)))
+        moved = jax.tree.map(lambda n, p: np.ravel(n - p), new, params)
+        steps[dtype] = np.concatenate(jax.tree.leaves(moved))
+    f32, bf16 = steps["float32"], steps["bfloat16"]
+    cos = f32 @ bf16 / np.linalg.norm(f32) / np.linalg.norm(bf16)
+    assert cos > 0.99, f"the bfloat16 step points elsewhere (cosine {cos:.4f})"
+    assert np.any(f32 != bf16), "matmul_dtype=bfloat16 changed nothing"

@@ -248,3 +248,30 @@ def test_dense_equals_the_plain_matmul_with_its_gradients(batch):
     for g, g_ref in zip(jax.jit(vjp)(ct), vjp_ref(ct), strict=True):
         assert g.shape == g_ref.shape
         np.testing.assert_allclose(g, g_ref, rtol=1e-5, atol=1e-5)
+
+
+def test_dense_on_bfloat16_operands_is_the_rounded_product_summed_in_float32():
+    from lfjax.kernels.dense import dense
+
+    x = jax.random.normal(jax.random.key(0), (3, 5, 6))
+    w = jax.random.normal(jax.random.key(1), (6, 4))
+    ct = jax.random.normal(jax.random.key(2), (3, 5, 4))
+
+    def rounded(a):  # the value bfloat16 holds, as float64 for the reference sums
+        return np.asarray(jnp.asarray(a).astype(jnp.bfloat16).astype(jnp.float32), np.float64)
+
+    out, vjp = jax.vjp(lambda a, b: dense(a, b, "bfloat16"), x, w)
+    dx, dw = jax.jit(vjp)(ct)
+    assert out.dtype == dx.dtype == dw.dtype == jnp.float32
+    np.testing.assert_allclose(out, rounded(x) @ rounded(w), rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(dx, rounded(ct) @ rounded(w).T, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(dw, rounded(x).reshape(-1, 6).T @ rounded(ct).reshape(-1, 4), rtol=1e-6, atol=1e-6)
+    # and it is not the float32 product: the rounding is there
+    assert np.abs(np.asarray(out) - np.asarray(x @ w)).max() > 1e-3
+
+
+def test_the_kernels_operand_dtypes_are_the_configs_choices():
+    from lfjax.config import CHOICES
+    from lfjax.kernels.dense import OPERAND_DTYPES
+
+    assert CHOICES["matmul_dtype"] == OPERAND_DTYPES

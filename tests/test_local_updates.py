@@ -30,7 +30,11 @@ def setup(case, obs_dim=5, num_actions=3):
     return cfg, spec, params, target, batch
 
 
-@pytest.mark.parametrize("case", CASES, ids=lambda c: "-".join(map(str, c.values())))
+# bfloat16 operands: the kernel's own backward (lfjax.kernels.dense) is what the Jacobian goes through
+BF16_CASES = [dict(agent="lf", context="stored", matmul_dtype="bfloat16"), dict(agent="ad", matmul_dtype="bfloat16")]
+
+
+@pytest.mark.parametrize("case", CASES + BF16_CASES, ids=lambda c: "-".join(map(str, c.values())))
 def test_no_gradient_crosses_cells(case):
     cfg, spec, params, target, batch = setup(case)
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
+from functools import partial
 
 import flax.linen as nn
 import jax
@@ -18,6 +19,7 @@ from lfjax.kernels.replay import Transition
 # ([254, 127, 127], batch 128) 1.44 / 1.25 ms per update against 1.25 / 1.15 plain, and
 # at the paper's ([985, 492, 492], batch 32) 3.30 / 3.34 against 3.41 / 3.15 (two
 # interleaved sittings, 2026-12-15; `python -m benchmarks.dense_ab`, which swaps this).
+# With matmul_dtype=bfloat16 the MLP takes the kernel, which is where the rounding is.
 MLP_DOT = jax.lax.dot_general
 
 
@@ -25,14 +27,16 @@ class MLP(nn.Module):
     widths: Sequence[int]
     num_actions: int
     layer_norm: bool = False  # LayerNorm after every hidden relu, as the LF/AD cell's switch does
+    matmul_dtype: str = "float32"  # lfjax.kernels.dense.OPERAND_DTYPES
 
     @nn.compact
     def __call__(self, x):
+        dot = MLP_DOT if self.matmul_dtype == "float32" else partial(dense_dot_general, operands=self.matmul_dtype)
         for w in self.widths:
-            x = nn.relu(nn.Dense(w, dot_general=MLP_DOT)(x))
+            x = nn.relu(nn.Dense(w, dot_general=dot)(x))
             if self.layer_norm:
                 x = nn.LayerNorm(epsilon=1e-6)(x)
-        return nn.Dense(self.num_actions, dot_general=MLP_DOT)(x)
+        return nn.Dense(self.num_actions, dot_general=dot)(x)
 
 
 class PatchConv3x3(nn.Module):
@@ -45,6 +49,7 @@ class PatchConv3x3(nn.Module):
     """
 
     features: int
+    matmul_dtype: str = "float32"
 
     @nn.compact
     def __call__(self, x):  # [..., H, W, C] -> [..., H-2, W-2, features]
@@ -54,7 +59,7 @@ class PatchConv3x3(nn.Module):
         h, w = x.shape[-3] - 2, x.shape[-2] - 2
         # (i, j, c) order of the concatenated patch = the kernel's row-major order
         patches = jnp.concatenate([x[..., i : i + h, j : j + w, :] for i in range(3) for j in range(3)], axis=-1)
-        return dense(patches, kernel.reshape(9 * c, self.features)) + bias
+        return dense(patches, kernel.reshape(9 * c, self.features), self.matmul_dtype) + bias
 
 
 class MinAtarQNet(nn.Module):
@@ -62,14 +67,16 @@ class MinAtarQNet(nn.Module):
 
     obs_shape: tuple[int, ...]
     num_actions: int
+    matmul_dtype: str = "float32"
 
     @nn.compact
     def __call__(self, x):
+        dot = partial(dense_dot_general, operands=self.matmul_dtype)
         x = x.reshape(x.shape[:-1] + tuple(self.obs_shape))
-        x = nn.relu(PatchConv3x3(16, name="Conv_0")(x))
+        x = nn.relu(PatchConv3x3(16, matmul_dtype=self.matmul_dtype, name="Conv_0")(x))
         x = x.reshape(x.shape[:-3] + (-1,))
-        x = nn.relu(nn.Dense(128, dot_general=dense_dot_general)(x))
-        return nn.Dense(self.num_actions, dot_general=dense_dot_general)(x)
+        x = nn.relu(nn.Dense(128, dot_general=dot)(x))
+        return nn.Dense(self.num_actions, dot_general=dot)(x)
 
 
 def mlp_num_params(obs_dim: int, widths: Sequence[int], num_actions: int) -> int:
@@ -99,10 +106,10 @@ def make_dqn_agent(cfg, obs_dim: int, obs_shape: tuple[int, ...], num_actions: i
             raise ConfigError(
                 f"agent=dqn_minatar needs an image observation (MinAtar); env={cfg.env} has shape {obs_shape}"
             )
-        net = MinAtarQNet(obs_shape=tuple(obs_shape), num_actions=num_actions)
+        net = MinAtarQNet(obs_shape=tuple(obs_shape), num_actions=num_actions, matmul_dtype=cfg.matmul_dtype)
     else:
         widths = cfg.dqn_layers or matched_widths(lf_params, obs_dim, num_actions, cfg.layers)
-        net = MLP(widths=tuple(widths), num_actions=num_actions, layer_norm=cfg.layer_norm)
+        net = MLP(tuple(widths), num_actions, layer_norm=cfg.layer_norm, matmul_dtype=cfg.matmul_dtype)
     opt = make_optimizer(cfg)
 
     def init(key):

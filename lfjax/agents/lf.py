@@ -58,6 +58,7 @@ def net_spec(cfg, obs_dim: int, num_actions: int) -> NetSpec:
             num_heads=cfg.num_heads,
             scaled_q=cfg.scaled_q,
             q_scale=cfg.q_scale,
+            matmul_dtype=cfg.matmul_dtype,
         ),
         forward=cfg.forward_connections,
         input_skip=cfg.input_skip,

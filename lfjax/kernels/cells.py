@@ -45,6 +45,8 @@ class CellSpec(NamedTuple):
     # for the actions. A log-gain lets Adam (steps ~lr in s) reach a 3x range in
     # ~4k updates without the LayerNorm gains of every unit having to grow together.
     q_scale: bool = False
+    # the operands of the cell's matrix products (lfjax.kernels.dense.OPERAND_DTYPES)
+    matmul_dtype: str = "float32"
 
 
 # ---------------------------------------------------------------------------
@@ -170,7 +172,7 @@ def cell_apply(p: dict, u: jax.Array, spec: CellSpec, out_mask: jax.Array | None
     mask = jnp.ones((width,), jnp.float32) if out_mask is None else out_mask
     chex.assert_shape(mask, (width,))
 
-    h = jax.nn.relu(dense(u, p["w_in"]) + p["b_in"])
+    h = jax.nn.relu(dense(u, p["w_in"], spec.matmul_dtype) + p["b_in"])
     if spec.layer_norm:
         h = layer_norm(h, mask, p["ln_scale"], p["ln_bias"])
     h = h * mask
@@ -182,13 +184,17 @@ def cell_apply(p: dict, u: jax.Array, spec: CellSpec, out_mask: jax.Array | None
         # read it strided and a transposed copy of w_q was made every update
         # (python -m benchmarks.profile_update; same numbers to float rounding).
         n_a, w_out = p["w_q"].shape[1:]
-        w = jnp.tanh(dense(h, p["w_q"].reshape(width, n_a * w_out)).reshape(*batch, n_a, w_out) + p["b_q"])
+        w = jnp.tanh(
+            dense(h, p["w_q"].reshape(width, n_a * w_out), spec.matmul_dtype).reshape(*batch, n_a, w_out) + p["b_q"]
+        )
     else:
         # AD: per-head query/key from the cell input; W = z2^T z1 summed over heads.
         # (as 2-D matmuls, for the gradient's layout: see the LF heads above)
         _, n_h, w_z = p["w_z1"].shape
-        z1 = dense(u, p["w_z1"].reshape(d_in, n_h * w_z)).reshape(*batch, n_h, w_z)
-        z2 = dense(u, p["w_z2"].reshape(d_in, n_h * spec.num_actions)).reshape(*batch, n_h, spec.num_actions)
+        z1 = dense(u, p["w_z1"].reshape(d_in, n_h * w_z), spec.matmul_dtype).reshape(*batch, n_h, w_z)
+        z2 = dense(u, p["w_z2"].reshape(d_in, n_h * spec.num_actions), spec.matmul_dtype).reshape(
+            *batch, n_h, spec.num_actions
+        )
         w = jnp.tanh(standardise_rows(jnp.einsum("...ha,...hw->...aw", z2, z1), mask))
     q = jnp.einsum("...aw,...w->...a", w * mask, h)
     if spec.scaled_q:

@@ -14,33 +14,56 @@ general: ``tests/test_cells.py``).
 
 from __future__ import annotations
 
+from functools import partial
+
 import jax
+import jax.numpy as jnp
+
+# The operand dtypes a product may take (Config.matmul_dtype). "bfloat16": both
+# operands rounded to bfloat16, products summed in float32 and returned as float32;
+# parameters, activations between products and the optimiser stay float32. On a CPU
+# with AVX512_BF16 (this project's) XLA runs that at ~1.9x float32's GFLOP/s, where
+# a bfloat16 result runs no faster or slower (python -m benchmarks.matmul_dtype).
+OPERAND_DTYPES = ("float32", "bfloat16")
 
 
-@jax.custom_vjp
-def dense(x: jax.Array, w: jax.Array) -> jax.Array:
-    """``x [..., D] @ w [D, N] -> [..., N]``."""
-    return x @ w
+def matmul(a: jax.Array, b: jax.Array, operands: str = "float32") -> jax.Array:
+    """``a @ b`` on ``operands``-typed operands, a float32 result."""
+    if operands == "float32":
+        return a @ b
+    dt = jnp.dtype(operands)
+    return jnp.matmul(a.astype(dt), b.astype(dt), preferred_element_type=jnp.float32)
 
 
-def _dense_fwd(x, w):
-    return x @ w, (x, w)
+@partial(jax.custom_vjp, nondiff_argnums=(2,))
+def dense(x: jax.Array, w: jax.Array, operands: str = "float32") -> jax.Array:
+    """``x [..., D] @ w [D, N] -> [..., N]`` (float32), on ``operands``-typed operands."""
+    return matmul(x, w, operands)
 
 
-def _dense_bwd(res, dz):
+def _dense_fwd(x, w, operands):
+    if operands != "float32":  # the backward's products read the rounded operands: kept at half the bytes
+        x, w = x.astype(operands), w.astype(operands)
+    return matmul(x, w, operands), (x, w)
+
+
+def _dense_bwd(operands, res, dz):
     x, w = res
     x2 = x.reshape(-1, x.shape[-1])
-    dw = jax.lax.optimization_barrier(x2.T) @ dz.reshape(-1, dz.shape[-1])
-    return dz @ w.T, dw
+    dw = matmul(jax.lax.optimization_barrier(x2.T), dz.reshape(-1, dz.shape[-1]), operands)
+    return matmul(dz, w.T, operands), dw
 
 
 dense.defvjp(_dense_fwd, _dense_bwd)
 
 
-def dense_dot_general(x, w, dimension_numbers, precision=None, preferred_element_type=None):
+def dense_dot_general(x, w, dimension_numbers, precision=None, preferred_element_type=None, operands="float32"):
     """:func:`dense` behind ``lax.dot_general``'s signature, for ``flax.linen.Dense(dot_general=...)``:
-    only the contraction ``nn.Dense`` makes (x's last axis with w's first, no batch axes)."""
+    only the contraction ``nn.Dense`` makes (x's last axis with w's first, no batch axes);
+    ``operands`` bound with ``functools.partial``."""
     (lhs_c, rhs_c), (lhs_b, rhs_b) = dimension_numbers
     if tuple(lhs_c) != (x.ndim - 1,) or tuple(rhs_c) != (0,) or lhs_b or rhs_b or w.ndim != 2:
+        if operands != "float32":
+            raise ValueError(f"dense_dot_general takes {operands} operands only for nn.Dense's contraction")
         return jax.lax.dot_general(x, w, dimension_numbers, precision, preferred_element_type)
-    return dense(x, w)
+    return dense(x, w, operands)
