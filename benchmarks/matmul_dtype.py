@@ -5,14 +5,15 @@
 
 A lever for the throughput issue that changes the arithmetic, so it is worth a
 learning-curve check only if XLA CPU runs bfloat16 products faster at all. Each
-shape ``MxKxN`` is one jitted ``[M, K] @ [K, N]`` in three variants: float32;
-bfloat16 inputs with a float32 result (``preferred_element_type``, how a mixed
-precision cell would call it); bfloat16 throughout. The default shapes are the
-matmul peak's and the largest product of an AD cell on Seaquest at learner=pqn's
-minibatch: 128 samples of the bottom cell's 1,112 inputs (1,000 of the frame,
-112 of context) against its 8 heads x 64 units of ``w_z1``. Rounds call every variant once each, in an order that
-alternates; prints one JSON line of the median GFLOP/s of each (model FLOPs,
-2MKN).
+shape ``MxKxN`` is one jitted ``[M, K] @ [K, N]`` in four variants: float32;
+bfloat16 operands with a float32 result (``preferred_element_type``); bfloat16
+throughout; and lfjax's kernel with ``bfloat16`` on float32 operands, which
+it converts inside the program, as ``matmul_dtype=bfloat16`` runs. The default
+shapes are the matmul peak's and the largest product of an AD cell on Seaquest
+at learner=pqn's minibatch: 128 samples of the bottom cell's 1,112 inputs
+(1,000 of the frame, 112 of context) against its 8 heads x 64 units of
+``w_z1``. Rounds call every variant once each, in an order that alternates;
+prints one JSON line of the median GFLOP/s of each (model FLOPs, 2MKN).
 
 ``--train ENV:AGENT:LEARNER,...`` adds whole training, as in
 :mod:`benchmarks.pqn`: each run's train chunks (one seed, one device, its
@@ -34,19 +35,22 @@ import numpy as np
 
 from benchmarks.timing import bench_train_rounds, timeit
 from lfjax.config import make_config
+from lfjax.kernels.dense import matmul
 
-VARIANTS = ("float32", "bf16_in_f32_out", "bfloat16")
+VARIANTS = ("float32", "bf16_in_f32_out", "bfloat16", "kernel_bfloat16")
 
 
 def product(variant: str):
     if variant == "bf16_in_f32_out":
         return jax.jit(lambda a, b: jnp.matmul(a, b, preferred_element_type=jnp.float32))
+    if variant == "kernel_bfloat16":  # float32 operands converted inside, as matmul_dtype=bfloat16 runs
+        return jax.jit(lambda a, b: matmul(a, b, "bfloat16"))
     return jax.jit(jnp.matmul)
 
 
 def operands(m: int, k: int, n: int, variant: str):
     ka, kb = jax.random.split(jax.random.key(0))
-    dtype = jnp.float32 if variant == "float32" else jnp.bfloat16
+    dtype = jnp.float32 if variant in ("float32", "kernel_bfloat16") else jnp.bfloat16
     return jax.random.normal(ka, (m, k), jnp.float32).astype(dtype), jax.random.normal(kb, (k, n)).astype(dtype)
 
 
