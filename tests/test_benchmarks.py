@@ -344,3 +344,21 @@ def test_collective_queue_counts_a_trial_that_finishes_and_one_killed_as_hung(ca
     row = json.loads(capsys.readouterr().out)
     assert row["calls"] == 2 and row["trials"] == 1 and row["hung"] == 0 and len(row["seconds"]) == 1
     assert collective_queue.trial(2, 1, 0, timeout=0.01) is None  # not done in 10 ms: counted as hung
+
+
+def test_matmul_dtype_gives_every_variant_and_a_training_ratio(capsys, tmp_path):
+    from benchmarks import matmul_dtype
+
+    out = tmp_path / "row.json"
+    matmul_dtype.main(["--shapes", "8x16x4", "--rounds", "1", "--train", "cartpole:lf:pqn", "--out", str(out)])
+    row = json.loads(capsys.readouterr().out)
+    assert json.loads(out.read_text()) == row
+    gflops = row["shapes"]["8x16x4"]["gflops_median"]
+    assert set(gflops) == set(matmul_dtype.VARIANTS) and all(g > 0 for g in gflops.values())
+    (train,) = row["train"]
+    assert train["env"] == "cartpole" and train["float32"] > 0 and train["bfloat16"] > 0
+    assert train["bfloat16_over_float32"] == pytest.approx(train["bfloat16"] / train["float32"])
+    with pytest.raises(SystemExit, match="not MxKxN"):
+        matmul_dtype.main(["--shapes", "8x16"])
+    with pytest.raises(SystemExit, match="not ENV:AGENT:LEARNER"):
+        matmul_dtype.main(["--shapes", "8x16x4", "--train", "cartpole:lf"])

@@ -22,8 +22,10 @@ import jax.numpy as jnp
 # The operand dtypes a product may take (Config.matmul_dtype). "bfloat16": both
 # operands rounded to bfloat16, products summed in float32 and returned as float32;
 # parameters, activations between products and the optimiser stay float32. On a CPU
-# with AVX512_BF16 (this project's) XLA runs that at ~1.9x float32's GFLOP/s, where
-# a bfloat16 result runs no faster or slower (python -m benchmarks.matmul_dtype).
+# with AVX512_BF16 (this project's) XLA runs such a product at ~1.9x float32's GFLOP/s
+# (a bfloat16 result: no faster); converting float32 operands here is a pass over the
+# weights at every product, which at 128-sample batches eats most of that
+# (python -m benchmarks.matmul_dtype: 1.12x at an AD cell's shape, 1.00-1.12x in training).
 OPERAND_DTYPES = ("float32", "bfloat16")
 
 
