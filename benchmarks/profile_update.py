@@ -1,7 +1,7 @@
 """Where one compiled update's time goes, op by op (issue 15's profiler step).
 
 ``python -m benchmarks.profile_update [--agent lf] [--layers 256,128,128]
-[--batch 32] [--layer-update fused] [--env breakout] [--top 25]``
+[--batch 32] [--layer-update fused] [--env breakout] [--matmul-dtype float32] [--top 25]``
 
 Runs the update as the throughput benchmark times it (``n`` updates in one
 ``lax.scan``), under ``jax.profiler.trace``, and reads the trace back with
@@ -112,11 +112,12 @@ def main(argv=None) -> None:
     ap.add_argument("--layer-update", default="fused", choices=("vmap", "loop", "fused"))
     ap.add_argument("--context", default="stored", choices=("stored", "burn_in"))
     ap.add_argument("--env", default="breakout")
+    ap.add_argument("--matmul-dtype", default="float32", choices=("float32", "bfloat16"))
     ap.add_argument("--top", type=int, default=25)
     args = ap.parse_args(argv)
     layers = tuple(int(w) for w in args.layers.split(","))
     extra = {} if args.agent == "dqn" else dict(layer_update=args.layer_update, context=args.context)
-    cfg = make_config(agent=args.agent, layers=layers, batch_size=args.batch, **extra)
+    cfg = make_config(agent=args.agent, layers=layers, batch_size=args.batch, matmul_dtype=args.matmul_dtype, **extra)
     print(report(profile(cfg, args.env), args.top))
 
 
