@@ -2,6 +2,7 @@
 
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -362,3 +363,48 @@ def test_matmul_dtype_gives_every_variant_and_a_training_ratio(capsys, tmp_path)
         matmul_dtype.main(["--shapes", "8x16"])
     with pytest.raises(SystemExit, match="not ENV:AGENT:LEARNER"):
         matmul_dtype.main(["--shapes", "8x16x4", "--train", "cartpole:lf"])
+
+
+def test_chunk_trace_union_and_hlo_classes():
+    from benchmarks.chunk_trace import hlo_ops, union_ns
+
+    # overlapping, nested, touching and apart: [0, 5) + [6, 9) = 8
+    assert union_ns([(0, 3), (2, 5), (3, 4), (6, 8), (7, 9)]) == 8
+    assert union_ns([]) == 0
+    hlo = "\n".join(
+        [
+            "%fused_computation.1 (p0: f32[4,8], p1: f32[8,2]) -> f32[4,2] {",
+            "  %p0 = f32[4,8]{1,0} parameter(0)",
+            "  %p1 = f32[8,2]{1,0} parameter(1)",
+            '  ROOT %dot.3 = f32[4,2]{1,0} dot(%p0, %p1), metadata={op_name="a/closed_call/q"}',
+            "}",
+            "%fused_computation.2 (p0: f32[4,8], c: f32[]) -> f32[8] {",
+            '  ROOT %r = f32[8]{0} reduce(%p0, %c), dimensions={0}, metadata={op_name="a/closed_call/sum"}',
+            "}",
+            "ENTRY %main (x: f32[4,8], w: f32[8,2]) -> f32[4,2] {",
+            "  %ynn_fusion.7 = f32[4,2]{1,0} fusion(%x, %w), kind=kCustom, calls=%fused_computation.1",
+            "  %ynn_fusion.8 = f32[8]{0} fusion(%x, %c), kind=kCustom, calls=%fused_computation.2",
+            "  ROOT %copy.1 = f32[4,2]{1,0} copy(%ynn_fusion.7)",
+            "}",
+        ]
+    )
+    ops = hlo_ops(hlo)
+    assert ops["ynn_fusion.7"] == dict(shape="f32[4,2]{1,0}", cls="dot", origin="q")
+    assert ops["ynn_fusion.8"]["cls"] == "reduce" and ops["ynn_fusion.8"]["origin"] == "sum"
+    assert ops["copy.1"]["cls"] == "copy"
+
+
+def test_chunk_trace_reads_a_train_chunks_ops(capsys):
+    # a tiny run's train chunk under the profiler: its ops are read back, busy is within
+    # the traced wall, and the matmuls are found among them
+    from benchmarks import chunk_trace
+
+    over = ["layers=[8,6,6]", "num_envs=4", "batch_size=16", "buffer_size=4000", "eval_episodes=1"]
+    chunk_trace.main(["--steps", "400", "--top", "3", *over])
+    out = capsys.readouterr().out
+    assert "a chunk of 400 env steps, 100 updates" in out
+    busy, traced = (float(re.search(rf"\b{w} ([\d.]+) s", out).group(1)) for w in ("ops busy", "traced"))
+    assert 0 < busy <= traced
+    assert re.search(r"^\| dot \| [\d.]+ \| [\d.]+ \|$", out, re.M), out
+    with pytest.raises(SystemExit, match="chunk_trace: .*layers"):
+        chunk_trace.main(["layers=oops"])
