@@ -57,15 +57,22 @@ SHARDS_PROLOGUE = """
         return all(np.array_equal(*[np.asarray(x.data) for x in leaf.addressable_shards])
                    for leaf in jax.tree.leaves(tree))
 
+    COMPILES, COMPILE_EVENT = [], "/jax/core/compile/backend_compile_duration"
+    jax.monitoring.register_event_duration_secs_listener(
+        lambda event, secs, **kw: COMPILES.append(event) if event == COMPILE_EVENT else None
+    )
+
     def resumes_exactly(driver, s, host):
-        # halfway through, to the host and back, to the end: the straight run's numbers
+        # halfway through, to the host and back, to the end: the straight run's numbers,
+        # and with the programs it ran (a resumed state placed or typed otherwise is a compile)
         c = driver.initial(s)
         for _ in range(s.trainer.shape.num_chunks // 2):
             c, _ = driver.step(s, c)
+        before = len(COMPILES)
         c = driver.Carry(driver.from_host(s.layout, driver.to_host(s.layout, c.state)), c.chunk)
         c = driver.drive(s, c)
         pairs = zip(jax.tree.leaves(driver.to_host(s.layout, c.state)), jax.tree.leaves(host))
-        return all(np.array_equal(x, y) for x, y in pairs)
+        return all(np.array_equal(x, y) for x, y in pairs) and len(COMPILES) == before
 """
 
 

@@ -287,3 +287,36 @@ def test_an_interrupt_in_the_final_evaluation_lands_after_the_summary(tmp_path, 
     assert "resume=" not in err
     summary = json.loads((out / "summary.json").read_text())
     assert len(summary["final_return"]) == make_config(parse_overrides(RUN)).num_seeds
+
+
+def test_a_resumed_state_runs_the_programs_it_was_saved_from():
+    """A state back from the host (a checkpoint, as a resume loads it) is typed and placed
+    as the chunk programs were compiled for: the resumed chunk compiles nothing. (Before,
+    gymnax's weakly typed scalars came back strong, and every resume compiled each chunk
+    program again, which the persistent cache missed too.)"""
+    import jax
+
+    from lfjax.config import make_config
+    from lfjax.drivers import driver
+
+    cfg = make_config(
+        env="breakout", total_steps=3000, layers=(8, 6, 6), num_envs=4, batch_size=16, buffer_size=2000,
+        learning_starts=500, progress=False, data_shards=1,
+    )  # fmt: skip
+    s = driver.setup(cfg)
+    c = driver.warm_up(s, driver.initial(s))
+    c, m = driver.step(s, c)
+    jax.block_until_ready(m)
+    compiles, listening = [], [True]
+    jax.monitoring.register_event_duration_secs_listener(
+        lambda event, secs, **kw: (
+            compiles.append(event) if listening[0] and event == "/jax/core/compile/backend_compile_duration" else None
+        )
+    )
+    try:
+        c = driver.Carry(driver.from_host(s.layout, driver.to_host(s.layout, c.state)), c.chunk)
+        c, m = driver.step(s, c)
+        jax.block_until_ready(m)
+    finally:
+        listening[0] = False
+    assert compiles == []

@@ -30,6 +30,7 @@ from typing import Any, NamedTuple
 
 import jax
 import numpy as np
+from jax import lax
 from jax.sharding import PartitionSpec as P
 from tqdm import tqdm
 
@@ -56,6 +57,17 @@ class RunFns(NamedTuple):
     evaluate: Any  # (params [R], key data [R, 2]) -> EvalResult [R]
 
 
+def strongly_typed(tree):
+    """``tree`` with no weakly typed leaf (a Python scalar's type, e.g. gymnax's ``time=0``).
+
+    A state that goes to the host and back (a checkpoint, a resume) comes back
+    strongly typed; a chunk program traced on the weak types is then not the one
+    it is called with, and every resume compiled each chunk program again (the
+    persistent cache missed it too). Typed so from the start, there is one program.
+    """
+    return jax.tree.map(lambda x: lax.convert_element_type(x, x.dtype) if jax.typeof(x).weak_type else x, tree)
+
+
 def sharded_fns(trainer: Trainer, layout: sharding.Layout, donate: bool = True) -> RunFns:
     """``jit(shard_map(vmap(...)))`` of the trainer's pieces; keys enter as key data.
 
@@ -65,7 +77,7 @@ def sharded_fns(trainer: Trainer, layout: sharding.Layout, donate: bool = True) 
 
     def init(key_data, hyper):
         k_init, _ = split_run_key(jax.random.wrap_key_data(key_data))
-        return trainer.init(k_init, hyper)
+        return strongly_typed(trainer.init(k_init, hyper))
 
     def evaluate(params, key_data):
         _, k_eval = split_run_key(jax.random.wrap_key_data(key_data))
@@ -152,7 +164,7 @@ def to_host(layout: sharding.Layout, state: TrainState) -> TrainState:
 
 
 def from_host(layout: sharding.Layout, host: TrainState) -> TrainState:
-    state = sharding.from_local(layout, host)
+    state = sharding.from_local(layout, host, sharding.state_specs(layout, TrainState))
     return state._replace(key=jax.random.wrap_key_data(state.key))
 
 

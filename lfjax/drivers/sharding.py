@@ -253,14 +253,26 @@ def from_global(layout: Layout, tree):
     return jax.tree.map(put, tree)
 
 
-def from_local(layout: Layout, tree):
-    """This process's rows ``[hi - lo, ...]`` -> sharded arrays of ``padded`` rows."""
+def from_local(layout: Layout, tree, specs=None):
+    """This process's rows ``[hi - lo, ...]`` -> sharded arrays of ``padded`` rows.
 
-    def put(x):
+    ``specs``: a pytree prefix of ``tree``'s PartitionSpecs (:func:`state_specs`); the
+    arrays are then placed as the chunk programs take them, where the default (the run
+    axis only) would hold a data-sharded leaf whole on each device, and the next call
+    would compile the program again for that placement."""
+
+    def put(sharding, x):
         x = np.asarray(x)
-        return jax.make_array_from_process_local_data(layout.sharding, x, (layout.padded, *x.shape[1:]))
+        return jax.make_array_from_process_local_data(sharding, x, (layout.padded, *x.shape[1:]))
 
-    return jax.tree.map(put, tree)
+    if specs is None:
+        return jax.tree.map(lambda x: put(layout.sharding, x), tree)
+    return jax.tree.map(
+        lambda spec, sub: jax.tree.map(lambda x: put(NamedSharding(layout.mesh, spec), x), sub),
+        specs,
+        tree,
+        is_leaf=lambda s: isinstance(s, P),
+    )
 
 
 def local(layout: Layout, tree):
