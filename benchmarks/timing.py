@@ -24,7 +24,11 @@ import numpy as np
 
 from lfjax import envs
 from lfjax.drivers import driver
+from lfjax.drivers.threefry import unroll_threefry_on_cpu
 from lfjax.kernels.replay import Transition
+
+# the benchmarks time what the command lines run (lfjax.drivers.threefry)
+unroll_threefry_on_cpu()
 
 
 def timeit(fn, *args, repeats=5, inner=1):

@@ -216,7 +216,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     # only now: lfjax.run imports gymnax, which starts the XLA backend (no more splitting)
+    from lfjax.drivers.threefry import unroll_threefry_on_cpu
     from lfjax.run import Diverged, graceful_stop_signals, stop_after
+
+    unroll_threefry_on_cpu()  # as python -m lfjax.train runs: the same numbers, fewer ops
 
     graceful_stop_signals()  # end a sitting with kill -TERM: the running run checkpoints
     timed_out = stop_after(args["time_limit"]) if args["time_limit"] else None

@@ -16,6 +16,7 @@ if __name__ == "__main__":
     # importing gymnax (envs) does.
     from lfjax.config import ConfigError
     from lfjax.drivers.sharding import initialize_from_env, raise_collective_timeout, split_cpu_for_data_shards
+    from lfjax.drivers.threefry import unroll_threefry_on_cpu
     from lfjax.io.cache import enable_compile_cache
 
     try:
@@ -23,6 +24,7 @@ if __name__ == "__main__":
         initialize_from_env()
         split_cpu_for_data_shards(sys.argv[1:])
         enable_compile_cache()
+        unroll_threefry_on_cpu()
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
         sys.exit(2)
