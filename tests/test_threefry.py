@@ -1,9 +1,12 @@
 """The command lines' unrolled threefry lowering on CPU (lfjax.drivers.threefry): the
 same bits and the same run, without the rolled loops."""
 
+import os
 import subprocess
 import sys
 import textwrap
+
+import pytest
 
 SCRIPT = """
     import jax, jax.numpy as jnp, numpy as np
@@ -44,3 +47,25 @@ def test_unrolled_threefry_gives_the_same_bits_and_run_without_loops():
     before, after = map(int, got["loops"].split())
     assert before > 0 and after == 0, got  # the rolled lowering's loops, then none
     assert got["same_draws"] == "True" and got["same_run"] == "True"
+
+
+def test_lfjax_threefry_rolled_keeps_jaxs_lowering():
+    code = """
+        import jax
+        from lfjax.drivers.threefry import unroll_threefry_on_cpu
+        f = jax.jit(lambda k: jax.random.uniform(k, (8,)))
+        print(unroll_threefry_on_cpu(), f.lower(jax.random.key(0)).compile().as_text().count(" while("))
+    """
+    env = dict(os.environ, LFJAX_THREEFRY="rolled")
+    out = subprocess.run([sys.executable, "-c", textwrap.dedent(code)], capture_output=True, text=True, env=env)
+    assert out.returncode == 0, out.stderr[-2000:]
+    in_effect, loops = out.stdout.split()
+    assert in_effect == "False" and int(loops) > 0
+
+
+def test_threefry_ab_refuses_a_bad_row():
+    from benchmarks.threefry_ab import parse_row
+
+    assert parse_row("breakout:lf:pqn") == "breakout:lf:pqn"
+    with pytest.raises(SystemExit, match="row 'breakout:lf'; accepted: ENV:AGENT:LEARNER"):
+        parse_row("breakout:lf")
