@@ -33,12 +33,12 @@ from pathlib import Path
 
 import jax
 
-from benchmarks.profile_update import kind_of
+from benchmarks.profile_update import _RUNTIME, kind_of
 from lfjax.config import ConfigError, make_config, parse_overrides
 from lfjax.drivers import driver
 
-# the runtime's own spans and waits, not ops (a wait sits inside the op that waits)
-RUNTIME = ("ThunkExecutor", "ThreadpoolListener", "end:", "SlinkyThreadPool")
+# the runtime's own spans, and its waits: a wait sits inside the op that waits
+RUNTIME = (*_RUNTIME, "SlinkyThreadPool")
 _CALL_PREFIX = re.compile(r"^.*closed_call/")  # the chunk's scans: the same for every op
 
 
@@ -206,7 +206,11 @@ def main(argv=None) -> None:
     args = ap.parse_args(argv)
     try:
         over = dict(
-            dict(env=args.env, preset="cpu", agent=args.agent, learner=args.learner, matmul_dtype=args.matmul_dtype),
+            env=args.env,
+            preset="cpu",
+            agent=args.agent,
+            learner=args.learner,
+            matmul_dtype=args.matmul_dtype,
             progress=False,
             data_shards=1,
             log_interval=args.steps,

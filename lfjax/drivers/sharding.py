@@ -29,6 +29,8 @@ from lfjax.config import AUTO, DATA_AXIS, make_config, parse_overrides, split_ti
 from lfjax.errors import ConfigError
 from lfjax.hyper import num_runs
 
+RUNS = P("runs")  # the run axis: every state leaf's, unless state_specs splits it further
+
 ENV_VARS = ("LFJAX_COORDINATOR", "LFJAX_NUM_PROCESSES", "LFJAX_PROCESS_ID")
 
 
@@ -178,7 +180,7 @@ class Layout(NamedTuple):
 
     @property
     def sharding(self) -> NamedSharding:
-        return NamedSharding(self.mesh, P("runs"))
+        return NamedSharding(self.mesh, RUNS)
 
     @property
     def local_runs(self) -> range:
@@ -253,26 +255,25 @@ def from_global(layout: Layout, tree):
     return jax.tree.map(put, tree)
 
 
-def from_local(layout: Layout, tree, specs=None):
+def from_local(layout: Layout, tree, specs=RUNS):
     """This process's rows ``[hi - lo, ...]`` -> sharded arrays of ``padded`` rows.
 
-    ``specs``: a pytree prefix of ``tree``'s PartitionSpecs (:func:`state_specs`); the
-    arrays are then placed as the chunk programs take them, where the default (the run
-    axis only) would hold a data-sharded leaf whole on each device, and the next call
-    would compile the program again for that placement."""
+    ``specs``: a pytree prefix of ``tree``'s PartitionSpecs (:func:`state_specs`; the
+    default, the run axis only, is ``layout.sharding``'s). Given the state's, the arrays
+    are placed as the chunk programs take them, where the run axis alone would hold a
+    data-sharded leaf whole on each device, and the next call would compile the program
+    again for that placement."""
 
-    def put(sharding, x):
+    def put(spec, x):
         x = np.asarray(x)
+        sharding = NamedSharding(layout.mesh, spec)
         return jax.make_array_from_process_local_data(sharding, x, (layout.padded, *x.shape[1:]))
 
-    if specs is None:
-        return jax.tree.map(lambda x: put(layout.sharding, x), tree)
-    return jax.tree.map(
-        lambda spec, sub: jax.tree.map(lambda x: put(NamedSharding(layout.mesh, spec), x), sub),
-        specs,
-        tree,
-        is_leaf=lambda s: isinstance(s, P),
-    )
+    return jax.tree.map(lambda spec, sub: jax.tree.map(lambda x: put(spec, x), sub), specs, tree, is_leaf=_is_spec)
+
+
+def _is_spec(x) -> bool:
+    return isinstance(x, P)
 
 
 def local(layout: Layout, tree):

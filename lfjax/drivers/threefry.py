@@ -16,28 +16,25 @@ It changes a lowering rule for the whole process, so only command lines call it
 
 from __future__ import annotations
 
+import functools
 import os
 
 ENV = "LFJAX_THREEFRY"  # "rolled": keep jax's CPU lowering (benchmarks.threefry_ab's baseline)
-_done = []
 
 
+@functools.cache
 def unroll_threefry_on_cpu() -> bool:
     """Lower threefry on CPU as jax does elsewhere (unrolled); once per process, before
     the first compile. Returns whether it is in effect: False with ``LFJAX_THREEFRY=rolled``,
     or where this jax has moved the (private) names; jax's own lowering then stands, with
     the same numbers."""
-    if _done:
-        return _done[0]
     if os.environ.get(ENV, "").strip().lower() == "rolled":
-        _done.append(False)
         return False
     try:
         from jax._src.interpreters import mlir
         from jax._src.random import threefry2x32 as tf
 
         mlir.register_lowering(tf.threefry2x32_p, tf._threefry2x32_lowering_rule, platform="cpu")
-        _done.append(True)
     except (ImportError, AttributeError):
-        _done.append(False)
-    return _done[0]
+        return False
+    return True
