@@ -7,7 +7,8 @@ loops were 5.8 of an update's ops and, with the 13 tuple copies per iteration,
 ~390 of the 876 ops an LF replay update ran (``python -m benchmarks.chunk_trace``,
 benchmarks/NOTES.md, 33rd session). Unrolled, the update runs 345 ops; the bits
 are the same (the same uint32 rounds, in the same order), so every number is
-(tested), and the chunk programs compiled no slower.
+(tested). The price is compile time: a first chunk (compile included) took 0-4.6 s
+longer in 7 of 9 pairs (``python -m benchmarks.threefry_ab``, its ``first_chunk_s``).
 
 It changes a lowering rule for the whole process, so only command lines call it
 (``python -m lfjax.train``, ``experiments.run``, the benchmarks); the library
