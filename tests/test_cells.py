@@ -270,6 +270,33 @@ def test_dense_on_bfloat16_operands_is_the_rounded_product_summed_in_float32():
     assert np.abs(np.asarray(out) - np.asarray(x @ w)).max() > 1e-3
 
 
+@pytest.mark.parametrize("batch", [(), (7,), (3, 5)])
+@pytest.mark.parametrize("padded", [False, True])
+def test_layer_norm_equals_its_autodiff_reference_with_its_gradients(batch, padded):
+    from lfjax.kernels.cells import layer_norm, layer_norm_reference
+
+    k = jax.random.split(jax.random.key(0), 4)
+    mask = jnp.array([1.0, 1.0, 1.0, 1.0, 0.0, 0.0]) if padded else jnp.ones(6)
+    # a relu output, as in the cell: some units exactly 0; padded units 0
+    h = jax.nn.relu(jax.random.normal(k[0], (*batch, 6))) * mask
+    scale, bias = jax.random.normal(k[1], (6,)), jax.random.normal(k[2], (6,))
+    ct = jax.random.normal(k[3], (*batch, 6)) * mask  # the cell masks h after the norm
+
+    def f(fn):
+        return jax.vjp(lambda a, s, b: fn(a, mask, s, b), h, scale, bias)
+
+    (out, vjp), (ref, vjp_ref) = f(layer_norm), f(layer_norm_reference)
+    np.testing.assert_allclose(out, ref, rtol=1e-5, atol=1e-5)
+    for g, g_ref in zip(jax.jit(vjp)(ct), vjp_ref(ct), strict=True):
+        assert g.shape == g_ref.shape
+        np.testing.assert_allclose(g, g_ref, rtol=1e-4, atol=1e-4)
+    # by hand: LN([0.5, 0]) = [1, -1] (mean 0.25, var 0.0625); d/dscale = ct * x_hat
+    two = jnp.array([0.5, 0.0])
+    y, vjp2 = jax.vjp(lambda s: layer_norm(two, jnp.ones(2), s, jnp.zeros(2)), jnp.ones(2))
+    np.testing.assert_allclose(y, [1.0, -1.0], atol=1e-4)
+    np.testing.assert_allclose(vjp2(jnp.array([2.0, 3.0]))[0], [2.0, -3.0], atol=1e-3)
+
+
 def test_the_kernels_operand_dtypes_are_the_configs_choices():
     from lfjax.config import CHOICES
     from lfjax.kernels.dense import OPERAND_DTYPES

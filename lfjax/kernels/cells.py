@@ -137,10 +137,58 @@ def _masked_moments(x: jax.Array, mask: jax.Array) -> tuple[jax.Array, jax.Array
     return mean, var
 
 
-def layer_norm(h: jax.Array, mask: jax.Array, scale: jax.Array, bias: jax.Array) -> jax.Array:
-    """LayerNorm over the valid units only (``mask`` 1 where a unit exists)."""
+def layer_norm_reference(h: jax.Array, mask: jax.Array, scale: jax.Array, bias: jax.Array) -> jax.Array:
+    """:func:`layer_norm` as plain jax ops, differentiated by autodiff (the tests' reference)."""
     mean, var = _masked_moments(h, mask)
     return (h - mean) * jax.lax.rsqrt(var + LN_EPS) * scale + bias
+
+
+def _sum_rows(x: jax.Array) -> jax.Array:
+    """``x [..., W] -> [W]``, the sum over every leading axis, as a ``[1, N] @ [N, W]`` product."""
+    x2 = x.reshape(-1, x.shape[-1])
+    return (jnp.ones((1, x2.shape[0]), x.dtype) @ x2)[0]
+
+
+def _row_dot(x: jax.Array, v: jax.Array) -> jax.Array:
+    """``x [..., W] . v [W] -> [..., 1]`` as one ``[N, W] @ [W, 1]`` product."""
+    return (x.reshape(-1, x.shape[-1]) @ v[:, None]).reshape(*x.shape[:-1], 1)
+
+
+def _ln_fwd(h, mask, scale, bias):
+    n = jnp.sum(mask)
+    mean = _row_dot(h, mask) / n
+    centred = h - mean
+    var = _row_dot(jnp.square(centred), mask) / n
+    rstd = jax.lax.rsqrt(var + LN_EPS)
+    x_hat = centred * rstd
+    return x_hat * scale + bias, (x_hat, rstd, mask, scale)
+
+
+def _ln_bwd(res, dy):
+    x_hat, rstd, mask, scale = res
+    n = jnp.sum(mask)
+    d_xhat = dy * scale
+    ones = jnp.ones_like(mask)
+    # d h_k = rstd (d_xhat_k - m_k/n sum_j d_xhat_j - m_k x_hat_k/n sum_j d_xhat_j x_hat_j)
+    dh = rstd * (d_xhat - mask * (_row_dot(d_xhat, ones) + x_hat * _row_dot(d_xhat * x_hat, ones)) / n)
+    return dh, jnp.zeros_like(mask), _sum_rows(dy * x_hat), _sum_rows(dy)
+
+
+@jax.custom_vjp
+def layer_norm(h: jax.Array, mask: jax.Array, scale: jax.Array, bias: jax.Array) -> jax.Array:
+    """LayerNorm over the valid units only (``mask`` 1 where a unit exists).
+
+    ``h [..., W]``, ``mask``, ``scale``, ``bias [W]``. The same function as
+    :func:`layer_norm_reference` to float rounding, with its every sum written as a
+    matrix product: XLA CPU ran the autodiff backward's sums (over the batch for
+    ``scale`` and ``bias``, over the units for ``h``) as YNNPACK reductions that took
+    30-190 us each where a product of the same size takes ~2 us
+    (``python -m benchmarks.chunk_trace``, issue 15). ``mask`` gets no gradient.
+    """
+    return _ln_fwd(h, mask, scale, bias)[0]
+
+
+layer_norm.defvjp(_ln_fwd, _ln_bwd)
 
 
 def standardise_rows(w: jax.Array, mask: jax.Array) -> jax.Array:
