@@ -56,6 +56,32 @@ def test_patch_conv_is_flax_conv(channels):
     jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4), g_ours, g_ref)
 
 
+def test_mlp_layer_norm_is_flax_layer_norm():
+    # the matched DQN's LayerNorm (the cells' kernel): flax's parameter tree and values,
+    # outputs and gradients, inside the MLP
+    import flax.linen as nn
+
+    from lfjax.agents import dqn
+
+    x = jax.nn.relu(jax.random.normal(jax.random.key(0), (6, 9)))
+    ref, ours = nn.LayerNorm(epsilon=1e-6), dqn.LayerNorm()
+    p_ref, p_ours = ref.init(jax.random.key(1), x), ours.init(jax.random.key(1), x)
+    jax.tree.map(np.testing.assert_array_equal, p_ref, p_ours)
+    p = jax.tree.map(lambda a: a + 0.3 * jax.random.normal(jax.random.key(2), a.shape), p_ref)
+
+    def loss(module):
+        return lambda p, x: jnp.sum(jnp.sin(3.0 * module.apply(p, x)))
+
+    np.testing.assert_allclose(ours.apply(p, x), ref.apply(p, x), rtol=1e-5, atol=1e-5)
+    g_ref = jax.grad(loss(ref), argnums=(0, 1))(p, x)
+    g_ours = jax.jit(jax.grad(loss(ours), argnums=(0, 1)))(p, x)
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4), g_ours, g_ref)
+    mlp = dqn.MLP(widths=(8, 8), num_actions=3, layer_norm=True)
+    names = jax.tree_util.tree_flatten_with_path(mlp.init(jax.random.key(3), x))[0]
+    paths = {"/".join(k.key for k in path) for path, _ in names}
+    assert paths >= {"params/LayerNorm_0/scale", "params/LayerNorm_1/bias"}
+
+
 @pytest.mark.parametrize("preset", ["cpu", "paper"])
 def test_dqn_matches_lf_param_count(preset):
     spec = envs.make_env("breakout")

@@ -11,6 +11,7 @@ import jax.numpy as jnp
 
 from lfjax.agents.base import Agent, UpdateMetrics, apply_updates, count_params, make_optimizer, mean_over_shards
 from lfjax.kernels import losses
+from lfjax.kernels.cells import layer_norm
 from lfjax.kernels.dense import dense, dense_dot_general
 from lfjax.kernels.replay import Transition
 
@@ -21,6 +22,20 @@ from lfjax.kernels.replay import Transition
 # interleaved sittings, 2026-12-15; `python -m benchmarks.dense_ab`, which swaps this).
 # With matmul_dtype=bfloat16 the MLP takes the kernel, which is where the rounding is.
 MLP_DOT = jax.lax.dot_general
+
+
+class LayerNorm(nn.Module):
+    """``nn.LayerNorm(epsilon=1e-6)``'s parameters (names, shapes, initial values) and
+    function, to float rounding, through the cells' kernel (lfjax.kernels.cells.layer_norm):
+    so that the matched DQN's LayerNorm runs as fast as the LF cell's, and the
+    comparison is of the learning rule, not of two LayerNorms."""
+
+    @nn.compact
+    def __call__(self, x):
+        w = x.shape[-1]
+        scale = self.param("scale", nn.initializers.ones_init(), (w,))
+        bias = self.param("bias", nn.initializers.zeros_init(), (w,))
+        return layer_norm(x, jnp.ones((w,), x.dtype), scale, bias)
 
 
 class MLP(nn.Module):
@@ -35,7 +50,7 @@ class MLP(nn.Module):
         for w in self.widths:
             x = nn.relu(nn.Dense(w, dot_general=dot)(x))
             if self.layer_norm:
-                x = nn.LayerNorm(epsilon=1e-6)(x)
+                x = LayerNorm()(x)
         return nn.Dense(self.num_actions, dot_general=dot)(x)
 
 
