@@ -506,7 +506,14 @@ LIMITS = {
     "train": (
         "The update is most of a training step at the cpu preset (4 updates of 128 per vectorised step "
         "of 16 envs); see the update rows. Seaquest's 6 actions make the heads a larger share, and its "
-        "env (~18k steps/s alone, 16 envs) about 5% of LF's step."
+        "env (~18k steps/s alone, 16 envs) about 5% of LF's step. A chunk's wall is its op time over "
+        "~1.25-1.3 threads, ops busy 93-94% of it (python -m benchmarks.chunk_trace, 2026-12-20, Breakout "
+        "at 48cd52e): per update LF 3.42 ms of op time against DQN's 2.43, dots 2.23 against 1.85 ms "
+        "(73 products against 20: three cells' smaller ones, the largest cell 0's per-action heads, "
+        "[128, 384]) and other fusions 0.93 against 0.44 ms (222 ops against 89: the heads' tanh, "
+        "LayerNorm, each cell's loss and clipping); the LayerNorm backward's slow reductions are gone "
+        "(0.42 -> 0.03 ms, its custom VJP). With data_shards=2, the CLI's default for one seed, the two "
+        "shards' halves of every product run side by side: see the data_shards table."
     ),
     "ad": (
         "AD's cell reads its whole input through 8 attention heads (w_z1, w_z2: ~5x an LF cell's MACs "
