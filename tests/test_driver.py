@@ -1,6 +1,7 @@
 """The chunk driver on its own: stepping, the hooks' calls, donation (the CLI's use is in test_cli, test_resume)."""
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -59,12 +60,24 @@ def test_a_chunk_is_dispatched_only_once_the_one_before_has_finished():
     # Stepping without looking at the results let XLA CPU queue programs until a
     # data-sharded run deadlocked (driver.step); the train chunk is compiled first,
     # so the second call's wait is the only thing that can make the first's metrics ready
-    s = driver.setup(tiny_cfg(**dict(TINY, total_steps=5000)))
+    # (not donated, so that the first chunk's state, what the wait is on, can be read
+    # after the next call: its metrics come from the same program, but the runtime marks
+    # a program's outputs ready one after another, and under load a metric was seen
+    # not yet marked when the state was, CI 2026-12-20)
+    s = driver.setup(tiny_cfg(**dict(TINY, total_steps=5000)), donate=False)
     carry, _ = driver.step(s, driver.warm_up(s, driver.initial(s)))
-    carry, first = driver.step(s, carry)
-    assert not all(x.is_ready() for x in jax.tree.leaves(first))  # the call itself does not wait
     carry, _ = driver.step(s, carry)
-    assert all(x.is_ready() for x in jax.tree.leaves(first))
+
+    def arrays(state):
+        return [
+            jax.random.key_data(x) if jnp.issubdtype(x.dtype, jax.dtypes.prng_key) else x
+            for x in jax.tree.leaves(state)
+        ]
+
+    first = carry.state
+    assert not all(x.is_ready() for x in arrays(first))  # the call itself does not wait
+    carry, _ = driver.step(s, carry)
+    assert all(x.is_ready() for x in arrays(first))
 
 
 def test_the_guard_stops_the_run_and_closes_the_rows(tiny):
