@@ -59,11 +59,10 @@ def test_drive_calls_the_hooks_per_chunk_and_equals_stepping(tiny):
 def test_a_chunk_is_dispatched_only_once_the_one_before_has_finished():
     # Stepping without looking at the results let XLA CPU queue programs until a
     # data-sharded run deadlocked (driver.step); the train chunk is compiled first,
-    # so the second call's wait is the only thing that can make the first's metrics ready
-    # (not donated, so that the first chunk's state, what the wait is on, can be read
-    # after the next call: its metrics come from the same program, but the runtime marks
-    # a program's outputs ready one after another, and under load a metric was seen
-    # not yet marked when the state was, CI 2026-12-20)
+    # so the next call's wait is the only thing that can make the first's state ready.
+    # Not donated, so that the first chunk's state, what the wait is on, can still be
+    # read after the next call (its metrics, read here before, were once seen not yet
+    # ready when the state was: CI under load, 2026-12-20)
     s = driver.setup(tiny_cfg(**dict(TINY, total_steps=5000)), donate=False)
     carry, _ = driver.step(s, driver.warm_up(s, driver.initial(s)))
     carry, _ = driver.step(s, carry)
