@@ -1,6 +1,6 @@
 """An experiment's seeds on one CPU device against one forced host device per seed.
 
-    python -m benchmarks.seed_devices [--env breakout] [--agent lf] [--seeds 3] [--chunks 3]
+    python -m benchmarks.seed_devices [--env breakout] [--agent lf] [--learner replay] [--seeds 3] [--chunks 3]
 
 The experiments run their seeds vmapped in one process (``num_seeds=3``). On
 one XLA CPU device that program runs as one stream of ops, and most of the
@@ -26,9 +26,10 @@ from benchmarks.timing import timed_chunks
 from lfjax.config import make_config
 
 
-def measure(env: str, agent: str, seeds: int, devices: int, chunks: int) -> dict:
-
-    cfg = make_config(env=env, agent=agent, preset="cpu", num_seeds=seeds, devices=devices, progress=False)
+def measure(env: str, agent: str, learner: str, seeds: int, devices: int, chunks: int) -> dict:
+    cfg = make_config(
+        env=env, agent=agent, learner=learner, preset="cpu", num_seeds=seeds, devices=devices, progress=False
+    )
     return dict(devices=devices, **timed_chunks(cfg, chunks))
 
 
@@ -42,8 +43,9 @@ def child_json(module: str, args: list[str], devices: int) -> dict:
     return json.loads(res.stdout.strip().splitlines()[-1])
 
 
-def child(env: str, agent: str, seeds: int, devices: int, chunks: int) -> dict:
-    args = ["--inner", str(devices), "--env", env, "--agent", agent, "--seeds", str(seeds), "--chunks", str(chunks)]
+def child(env: str, agent: str, learner: str, seeds: int, devices: int, chunks: int) -> dict:
+    args = ["--inner", str(devices), "--env", env, "--agent", agent, "--learner", learner]
+    args += ["--seeds", str(seeds), "--chunks", str(chunks)]
     return child_json("benchmarks.seed_devices", args, devices)
 
 
@@ -51,23 +53,25 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--env", default="breakout")
     ap.add_argument("--agent", default="lf")
+    ap.add_argument("--learner", default="replay")
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--chunks", type=int, default=3)
     ap.add_argument("--inner", type=int, default=0, help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
     if a.inner:
-        print(json.dumps(measure(a.env, a.agent, a.seeds, a.inner, a.chunks)))
+        print(json.dumps(measure(a.env, a.agent, a.learner, a.seeds, a.inner, a.chunks)))
         return 0
-    print(json.dumps(run(a.env, a.agent, a.seeds, a.chunks)))
+    print(json.dumps(run(a.env, a.agent, a.learner, a.seeds, a.chunks)))
     return 0
 
 
-def run(env: str, agent: str, seeds: int, chunks: int) -> dict:
+def run(env: str, agent: str, learner: str, seeds: int, chunks: int) -> dict:
     """Both device counts, one after the other: the JSON this prints."""
-    rows = [child(env, agent, seeds, d, chunks) for d in (1, seeds)]
+    rows = [child(env, agent, learner, seeds, d, chunks) for d in (1, seeds)]
     return dict(
         env=env,
         agent=agent,
+        learner=learner,
         seeds=seeds,
         cpu_count=os.cpu_count(),
         rows=rows,

@@ -320,7 +320,9 @@ def main(argv=None):
     # 8. an experiment's seeds on 1 device vs one forced host device per seed (subprocesses;
     # minutes each, so not in --quick: the renderer is tested on a recorded result)
     if not q:
-        res["seed_devices"] = [seed_devices.run(env="breakout", agent=a, seeds=3, chunks=3) for a in ("lf", "ad")]
+        res["seed_devices"] = [
+            seed_devices.run(env="breakout", agent=a, learner="replay", seeds=3, chunks=3) for a in ("lf", "ad")
+        ]
         print(res["seed_devices"], flush=True)
 
     # 9. one seed on 1 device vs data_shards=2 (the CLI's default for one seed on 2+ cores),

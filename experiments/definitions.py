@@ -267,8 +267,14 @@ def runs_of(experiment: str, budget: str, games=None, variants=None) -> list[Run
     ]
 
 
-def run_overrides(spec: RunSpec) -> dict:
-    """The ``lfjax.config`` overrides of one run."""
+def run_overrides(spec: RunSpec, single_width: bool = True) -> dict:
+    """The ``lfjax.config`` overrides of one run.
+
+    ``single_width=False`` leaves a single-cell variant at the stack's layers: the
+    width that matches the stack's parameter count needs the env's shapes, and
+    importing the envs (gymnax) starts the XLA backend, after which the CPU can no
+    longer be split into devices (``experiments.run`` counts the runs first, with this).
+    """
     from lfjax.config import make_config
 
     b = BUDGETS[spec.budget]
@@ -281,7 +287,7 @@ def run_overrides(spec: RunSpec) -> dict:
     if over["agent"] == "dqn_minatar":  # its own net and one env: the tiny sizes do not apply
         for k in ("layers", "dqn_layers", "num_envs"):
             over.pop(k, None)
-    if single:
+    if single and single_width:
         over["layers"] = (matched_single_width(make_config(over)),)
     over["checkpoint_every"] = max(1, steps // b.checkpoints)
     if spec.eval_points:

@@ -24,7 +24,7 @@ from pathlib import Path
 
 from experiments import report
 from experiments.definitions import BUDGETS, EXPERIMENTS, RunSpec, run_dir, run_overrides, runs_of
-from lfjax.config import parse_duration  # no jax: lfjax.config imports no backend
+from lfjax.config import ConfigError, make_config, parse_duration, wants_help  # no jax: lfjax.config imports no backend
 
 DEFAULT_ROOT = Path(__file__).resolve().parent / "results"
 # what may differ between the saved config.json of a run and a re-run of it
@@ -44,8 +44,6 @@ def _comparable(d: dict) -> dict:
 
 
 def _saved_config(path: Path) -> dict:
-    from lfjax.config import ConfigError, make_config
-
     saved = json.loads(path.read_text())
     try:
         return make_config(saved).to_dict()
@@ -76,6 +74,11 @@ def _record_sitting(out: Path, started: float, from_step: int | None, finished: 
     atomic_write_text(path, json.dumps(sittings, indent=2))
 
 
+def split_cpu_for(choice: str, specs: list[RunSpec]) -> int:
+    """:func:`split_cpu` for the runs ``specs``, counted without starting the backend."""
+    return split_cpu(choice, [make_config(run_overrides(s, single_width=False)) for s in specs])
+
+
 def split_cpu(choice: str, cfgs: list) -> int:
     """``cpu_devices`` (``auto``: the most runs of any of ``cfgs``, where the backend has not
     started yet, as in a process of its own) -> devices now visible."""
@@ -93,7 +96,6 @@ def split_cpu(choice: str, cfgs: list) -> int:
 
 def on_devices(cfg, visible: int):
     """``cfg`` with its runs sharded over as many of ``visible`` devices as they fill evenly."""
-    from lfjax.config import make_config
     from lfjax.drivers.sharding import devices_for
     from lfjax.hyper import num_runs
 
@@ -104,7 +106,6 @@ def run_one(spec: RunSpec, root: Path, progress: bool = True, devices: int = 1) 
     """Train one (game, variant) unless already done; resume if interrupted before.
     ``devices``: those visible, over which its runs are sharded (as many as fill them evenly)."""
     from lfjax import run as lfrun
-    from lfjax.config import make_config
     from lfjax.env_names import is_gymnasium
     from lfjax.host_env import why_not_resumable
     from lfjax.io.store import atomic_write_text
@@ -201,8 +202,6 @@ def argv_value(argv: list[str], key: str) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from lfjax.config import ConfigError, make_config, wants_help
-
     argv = sys.argv[1:] if argv is None else argv
     if wants_help(argv):
         print(f"{__doc__}\nNAME: one of {', '.join(EXPERIMENTS)}")
@@ -211,7 +210,7 @@ def main(argv: list[str] | None = None) -> int:
         args = parse_args(argv)
         specs = runs_of(args["name"], args["budget"], args["games"], args["agents"])
         todo = [s for s in specs if run_status(run_dir(Path(args["root"]), s)) in ("new", "partial")]
-        devices = split_cpu(args["cpu_devices"], [make_config(run_overrides(s)) for s in todo])
+        devices = split_cpu_for(args["cpu_devices"], todo)
     except (ExperimentError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

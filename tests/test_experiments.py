@@ -497,6 +497,24 @@ def test_the_command_shards_each_runs_seeds_over_split_cpu_devices(tmp_path):
     assert (cfg["num_seeds"], cfg["devices"]) == (2, 2)
 
 
+def test_single_cell_runs_are_counted_before_the_backend_starts():
+    """The single-cell ablations' width needs the env's shapes (gymnax, which starts the
+    backend on import): counting the runs must not import it, or the CPU stays one
+    device for every run of the command (the 5-seed ablations-pqn ran so until 2026-12-23)."""
+    code = (
+        "from experiments.definitions import runs_of\n"
+        "from experiments.run import split_cpu_for\n"
+        "specs = runs_of('ablations-pqn', 'cpu', ('seaquest',), ('lf-pqn', 'lf-pqn-single'))\n"
+        "print(split_cpu_for('auto', specs))\n"
+    )
+    res = subprocess.run([sys.executable, "-c", code], env=cli_env(), capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert res.stdout.split()[-1] == "5"  # 5 seeds: 5 devices
+    # and the single cell's overrides still get their matched width once counted
+    spec = next(s for s in runs_of("ablations-pqn", "cpu", ("seaquest",)) if s.variant == "lf-pqn-single")
+    assert len(run_overrides(spec)["layers"]) == 1 and "layers" not in run_overrides(spec, single_width=False)
+
+
 def test_the_numpy_minatar_runs_differ_from_gymnaxs_only_in_the_env():
     from experiments.definitions import BUDGETS, base_game, game_env
 
