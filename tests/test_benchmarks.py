@@ -262,6 +262,16 @@ def test_optimizer_ab_times_the_same_arithmetic_both_ways():
         assert set(out["ms_per_step"]) == {"optax", "fused"} and out["fused_over_optax"] > 0
 
 
+def test_head_weights_times_both_forms_at_each_shape(capsys):
+    from benchmarks import head_weights
+
+    assert head_weights.main(["--batch", "4", "--rounds", "1", "--reps", "2"]) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    rows = {(r["actions"], r["units"], r["pass"]): r for r in out["rows"]}
+    assert set(rows) == {(a, w, p) for a, w in head_weights.SHAPES for p in ("forward", "forward+backward")}
+    assert all(r["einsum_us"] > 0 and r["head_weights_us"] > 0 for r in rows.values())
+
+
 def test_layer_update_times_the_presets_run_under_each_mode(tmp_path):
     """benchmarks.layer_update: the preset's run with only layer_update changed, every mode
     timed per round, each one's ratio to the preset's own mode (AD's on MinAtar: fused)."""

@@ -297,6 +297,30 @@ def test_layer_norm_equals_its_autodiff_reference_with_its_gradients(batch, padd
     np.testing.assert_allclose(vjp2(jnp.array([2.0, 3.0]))[0], [2.0, -3.0], atol=1e-3)
 
 
+@pytest.mark.parametrize("batch", [(), (5,), (2, 3)])
+def test_head_weights_equal_the_einsum_with_their_gradients(batch):
+    from lfjax.kernels.cells import head_weights
+
+    k = jax.random.split(jax.random.key(1), 3)
+    z2, z1 = jax.random.normal(k[0], (*batch, 8, 3)), jax.random.normal(k[1], (*batch, 8, 5))
+    ct = jax.random.normal(k[2], (*batch, 3, 5))
+
+    def ref(a, b):
+        return jnp.einsum("...ha,...hw->...aw", a, b)
+
+    (out, vjp), (want, vjp_ref) = jax.vjp(head_weights, z2, z1), jax.vjp(ref, z2, z1)
+    assert out.shape == (*batch, 3, 5)
+    np.testing.assert_allclose(out, want, rtol=1e-5, atol=1e-5)
+    for g, g_ref in zip(jax.jit(vjp)(ct), vjp_ref(ct), strict=True):
+        assert g.shape == g_ref.shape
+        np.testing.assert_allclose(g, g_ref, rtol=1e-5, atol=1e-5)
+    # by hand, two heads: W[a, w] = z2[0, a] z1[0, w] + z2[1, a] z1[1, w]
+    a, b = jnp.array([[1.0], [2.0]]), jnp.array([[3.0, 4.0], [5.0, 6.0]])
+    np.testing.assert_allclose(head_weights(a, b), [[13.0, 16.0]])
+    # under vmap (the layer axis, the seeds) it is the same function
+    np.testing.assert_allclose(jax.vmap(head_weights)(z2[None], z1[None])[0], want, rtol=1e-5, atol=1e-5)
+
+
 def test_the_kernels_operand_dtypes_are_the_configs_choices():
     from lfjax.config import CHOICES
     from lfjax.kernels.dense import OPERAND_DTYPES

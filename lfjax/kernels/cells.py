@@ -191,6 +191,34 @@ def layer_norm(h: jax.Array, mask: jax.Array, scale: jax.Array, bias: jax.Array)
 layer_norm.defvjp(_ln_fwd, _ln_bwd)
 
 
+@jax.custom_vjp
+def head_weights(z2: jax.Array, z1: jax.Array) -> jax.Array:
+    """AD's per-sample attention weights ``sum_h z2[h, a] z1[h, w]``: ``z2 [..., H, A]``,
+    ``z1 [..., H, W]`` -> ``[..., A, W]``.
+
+    The same function as ``jnp.einsum("...ha,...hw->...aw", z2, z1)`` to float rounding
+    (the order of the sum over the heads). That einsum is a batched matmul, one tiny
+    ``[A, H] x [H, W]`` product per sample, which XLA CPU ran at 100-300 us for a
+    128-sample batch; the same sum as a broadcast product over the heads is one loop
+    fusion, 2.4-3.5x faster at AD's shapes (``python -m benchmarks.head_weights``). The
+    backward's two contractions (over the actions, over the units) stay einsums:
+    there the batched dots measured faster than the broadcast forms.
+    """
+    return jnp.sum(z2[..., :, :, None] * z1[..., :, None, :], axis=-3)
+
+
+def _head_weights_fwd(z2, z1):
+    return head_weights(z2, z1), (z2, z1)
+
+
+def _head_weights_bwd(res, g):
+    z2, z1 = res
+    return jnp.einsum("...aw,...hw->...ha", g, z1), jnp.einsum("...aw,...ha->...hw", g, z2)
+
+
+head_weights.defvjp(_head_weights_fwd, _head_weights_bwd)
+
+
 def standardise_rows(w: jax.Array, mask: jax.Array) -> jax.Array:
     """Each row of ``w [A, W]`` to zero mean, unit std over the valid units."""
     mean, var = _masked_moments(w, mask)
@@ -243,7 +271,7 @@ def cell_apply(p: dict, u: jax.Array, spec: CellSpec, out_mask: jax.Array | None
         z2 = dense(u, p["w_z2"].reshape(d_in, n_h * spec.num_actions), spec.matmul_dtype).reshape(
             *batch, n_h, spec.num_actions
         )
-        w = jnp.tanh(standardise_rows(jnp.einsum("...ha,...hw->...aw", z2, z1), mask))
+        w = jnp.tanh(standardise_rows(head_weights(z2, z1), mask))
     q = jnp.einsum("...aw,...w->...a", w * mask, h)
     if spec.scaled_q:
         q = q * jax.lax.rsqrt(jnp.sum(mask))
