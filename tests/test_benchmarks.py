@@ -272,6 +272,16 @@ def test_head_weights_times_both_forms_at_each_shape(capsys):
     assert all(r["einsum_us"] > 0 and r["head_weights_us"] > 0 for r in rows.values())
 
 
+def test_matmul_shapes_times_every_shape_at_both_row_counts(capsys):
+    from benchmarks import matmul_shapes
+
+    assert matmul_shapes.main(["--rounds", "1", "--reps", "2"]) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    got = {(r["m"], r["k"], r["n"]) for r in out["rows"]}
+    assert got == {(m, k, n) for k, n in matmul_shapes.SHAPES for m in matmul_shapes.ROWS}
+    assert all(r["gflops"] > 0 for r in out["rows"]) and out["cores"] >= 1
+
+
 def test_layer_update_times_the_presets_run_under_each_mode(tmp_path):
     """benchmarks.layer_update: the preset's run with only layer_update changed, every mode
     timed per round, each one's ratio to the preset's own mode (AD's on MinAtar: fused)."""
