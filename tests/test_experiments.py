@@ -262,7 +262,7 @@ def test_interrupted_sweep_resumes_to_the_same_result(tiny_root, tmp_path, monke
     started_with = json.loads((d / "config.json").read_text())["layer_update"]
     other = "vmap" if started_with == "fused" else "fused"  # the optimiser state's layout differs
     real_overrides = exprun.run_overrides
-    monkeypatch.setattr(exprun, "run_overrides", lambda spec: dict(real_overrides(spec), layer_update=other))
+    monkeypatch.setattr(exprun, "run_overrides", lambda s, **kw: dict(real_overrides(s, **kw), layer_update=other))
     assert exprun.main(argv) == 0
     ref = exprun.run_dir(tiny_root, RunSpec("cartpole", "lf", "tiny"))
     assert (d / "metrics.csv").read_text() == (ref / "metrics.csv").read_text()
