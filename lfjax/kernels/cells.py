@@ -200,7 +200,7 @@ def head_weights(z2: jax.Array, z1: jax.Array) -> jax.Array:
     (the order of the sum over the heads). That einsum is a batched matmul, one tiny
     ``[A, H] x [H, W]`` product per sample, which XLA CPU ran at 100-300 us for a
     128-sample batch; the same sum as a broadcast product over the heads is one loop
-    fusion, 2.4-3.5x faster at AD's shapes (``python -m benchmarks.head_weights``). The
+    fusion, 2.0-3.8x faster at AD's shapes (``python -m benchmarks.head_weights``). The
     backward's two contractions (over the actions, over the units) stay einsums:
     there the batched dots measured faster than the broadcast forms.
     """
