@@ -15,11 +15,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import time
 
 import jax
 
-from benchmarks.timing import fake_batch, updates_in_scan
+from benchmarks.timing import fake_batch, interleaved_medians, updates_in_scan
 from lfjax import envs
 from lfjax.agents import dqn, make_agent
 from lfjax.config import make_config
@@ -54,13 +53,8 @@ def main(argv=None) -> int:
     widths = dqn.matched_widths(lf.num_params, spec.obs_dim, spec.num_actions, layers)
     cfg = make_config(agent="dqn", layers=layers, dqn_layers=widths, batch_size=a.batch)
     variants = {"dense": compiled(cfg, spec, False), "plain": compiled(cfg, spec, True)}
-    ms = {k: [] for k in variants}
-    for _ in range(a.rounds):
-        for k, (fn, p, o) in variants.items():
-            t0 = time.perf_counter()
-            jax.block_until_ready(fn(p, o))
-            ms[k].append((time.perf_counter() - t0) * 1e3 / SCAN)
-    med = {k: sorted(v)[len(v) // 2] for k, v in ms.items()}
+    calls = {k: lambda fn=fn, p=p, o=o: jax.block_until_ready(fn(p, o)) for k, (fn, p, o) in variants.items()}
+    med = {k: s * 1e3 / SCAN for k, s in interleaved_medians(calls, a.rounds).items()}
     out = dict(layers=list(layers), dqn_widths=list(widths), batch=a.batch, ms_per_update=med)
     out["plain_over_dense_time"] = med["plain"] / med["dense"]
     print(json.dumps(out))

@@ -17,11 +17,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import time
 
 import jax
 import jax.numpy as jnp
 
+from benchmarks.timing import interleaved_medians
 from lfjax.kernels.cells import head_weights
 
 SHAPES = ((3, 64), (3, 48), (18, 48))  # (actions, units); 8 heads
@@ -65,13 +65,7 @@ def measure(batch: int, rounds: int, reps: int) -> list[dict]:
                 n: scanned(f, z2, z1, g, reps, grad)
                 for n, f in (("einsum", einsum_weights), ("head_weights", head_weights))
             }
-            times = {n: [] for n in fns}
-            for _ in range(rounds):
-                for n, f in fns.items():
-                    t = time.perf_counter()
-                    f()
-                    times[n].append((time.perf_counter() - t) / reps * 1e6)
-            med = {n: sorted(v)[len(v) // 2] for n, v in times.items()}
+            med = {n: s / reps * 1e6 for n, s in interleaved_medians(fns, rounds).items()}
             rows.append(
                 dict(
                     actions=a,

@@ -17,10 +17,11 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import time
 
 import jax
 import jax.numpy as jnp
+
+from benchmarks.timing import interleaved_medians
 
 # (K, N): LF's cells at layers=[128, 64, 64] (cell 0's per-action heads, cell 1's
 # input and heads) and the matched DQN's hidden layers, width 253
@@ -45,16 +46,10 @@ def scanned(m: int, k: int, n: int, reps: int):
 
 def measure(rounds: int, reps: int) -> list[dict]:
     shapes = [(m, k, n) for k, n in SHAPES for m in ROWS]
-    fns = {s: scanned(*s, reps) for s in shapes}
-    times = {s: [] for s in shapes}
-    for _ in range(rounds):
-        for s, f in fns.items():
-            t = time.perf_counter()
-            f()
-            times[s].append((time.perf_counter() - t) / reps * 1e6)
+    med = interleaved_medians({s: scanned(*s, reps) for s in shapes}, rounds)
     rows = []
-    for (m, k, n), ts in times.items():
-        us = sorted(ts)[len(ts) // 2]
+    for (m, k, n), secs in med.items():
+        us = secs / reps * 1e6
         rows.append(dict(m=m, k=k, n=n, us=us, gflops=2 * m * k * n / us / 1e3))
     return rows
 

@@ -19,12 +19,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import time
 
 import jax
 import jax.numpy as jnp
 import optax
 
+from benchmarks.timing import interleaved_medians
 from lfjax import envs
 from lfjax.agents.base import make_optimizer
 from lfjax.agents.lf import net_spec
@@ -106,13 +106,8 @@ def main(argv: list[str] | None = None) -> dict:
         float(jnp.max(jnp.abs(x - y)))
         for x, y in zip(jax.tree.leaves(ends["optax"][0]), jax.tree.leaves(ends["fused"][0]), strict=True)
     )
-    times = {k: [] for k in fns}
-    for _ in range(a.rounds):
-        for k, f in fns.items():
-            t = time.perf_counter()
-            jax.block_until_ready(f(params, states))
-            times[k].append((time.perf_counter() - t) / a.steps * 1e3)
-    med = {k: sorted(v)[len(v) // 2] for k, v in times.items()}
+    calls = {k: lambda f=f: jax.block_until_ready(f(params, states)) for k, f in fns.items()}
+    med = {k: s / a.steps * 1e3 for k, s in interleaved_medians(calls, a.rounds).items()}
     out = dict(
         agent=a.agent,
         env=a.env,

@@ -46,6 +46,19 @@ def timeit(fn, *args, repeats=5, inner=1):
     return compile_s, float(np.min(times)), float(np.median(times))
 
 
+def interleaved_medians(calls: dict, rounds: int) -> dict:
+    """The median wall seconds of each of ``calls`` (name -> a function of no arguments
+    that blocks until its result is ready), timed in ``rounds`` interleaved rounds, one
+    call of each per round, so that a drift of the machine's speed moves all alike."""
+    times = {k: [] for k in calls}
+    for _ in range(rounds):
+        for k, call in calls.items():
+            t0 = time.perf_counter()
+            call()
+            times[k].append(time.perf_counter() - t0)
+    return {k: sorted(v)[len(v) // 2] for k, v in times.items()}
+
+
 def matmul_peak(n=1024, repeats=10):
     a = jax.random.normal(jax.random.key(0), (n, n), jnp.float32)
     f = jax.jit(lambda x: x @ x)
