@@ -199,10 +199,11 @@ def head_weights(z2: jax.Array, z1: jax.Array) -> jax.Array:
     The same function as ``jnp.einsum("...ha,...hw->...aw", z2, z1)`` to float rounding
     (the order of the sum over the heads). That einsum is a batched matmul, one tiny
     ``[A, H] x [H, W]`` product per sample, which XLA CPU ran at 100-300 us for a
-    128-sample batch; the same sum as a broadcast product over the heads is one loop
-    fusion, 2.0-3.8x faster at AD's shapes (``python -m benchmarks.head_weights``). The
-    backward's two contractions (over the actions, over the units) stay einsums:
-    there the batched dots measured faster than the broadcast forms.
+    128-sample batch; the same sum as a broadcast product and a reduction over the heads
+    (two fused ops in an AD update's trace) is 2.0-3.8x faster at AD's shapes
+    (``python -m benchmarks.head_weights``). The backward's two contractions (over
+    the actions, over the units) stay einsums: there the batched dots measured
+    faster than the broadcast forms.
     """
     return jnp.sum(z2[..., :, :, None] * z1[..., :, None, :], axis=-3)
 
