@@ -428,3 +428,26 @@ def test_chunk_trace_reads_a_train_chunks_ops(capsys):
     assert re.search(r"^\| dot \| [\d.]+ \| [\d.]+ \|$", out, re.M), out
     with pytest.raises(SystemExit, match="chunk_trace: .*layers"):
         chunk_trace.main(["layers=oops"])
+
+
+def test_chains_times_one_two_and_two_device_chains(capsys):
+    """benchmarks.chains: every row timed (the two-device one in a child with two host
+    devices), and the ratios are those of the rows printed."""
+    from benchmarks import chains
+
+    res = chains.main(["--rows", "8", "--width", "8", "--depth", "2", "--rounds", "1", "--reps", "1"])
+    us = res["us_per_call"]
+    assert set(us) == {"one chain", "two chains", "one chain, twice the rows", "two chains on two devices"}
+    assert all(v > 0 for v in us.values())
+    assert res["two_chains_over_one"] == us["two chains"] / us["one chain"]
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["depth"] == 2
+
+
+def test_a_chain_is_its_products_and_tanhs():
+    import jax.numpy as jnp
+
+    from benchmarks import chains
+
+    x, ws = chains.inputs(3, 4, 2, 1)
+    want = jnp.tanh(jnp.tanh(x[0] @ ws[0, 0]) @ ws[0, 1])
+    assert jnp.allclose(chains.chain(x[0], list(ws[0])), want)
