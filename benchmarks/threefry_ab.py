@@ -16,42 +16,19 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import statistics
-import subprocess
-import sys
 from pathlib import Path
 
+from benchmarks.timing import child_train_row, parse_train_row
 from lfjax.drivers.threefry import ENV
-
-CHILD = """
-import json, sys
-from benchmarks.timing import timed_chunks
-from lfjax.config import make_config
-env, agent, learner = sys.argv[1].split(":")
-steps = 16384 if learner == "pqn" else 8000
-cfg = make_config(env=env, preset="cpu", agent=agent, learner=learner, progress=False, data_shards=1,
-                  log_interval=steps, learning_starts=steps, total_steps=steps * (int(sys.argv[2]) + 4))
-r = timed_chunks(cfg, int(sys.argv[2]))
-print(json.dumps(dict(env_steps_per_s=r["env_steps_per_s"], first_chunk_s=r["first_chunk_s_incl_compile"])))
-"""
 
 
 def parse_row(text: str) -> str:
-    parts = text.split(":")
-    if len(parts) != 3 or parts[2] not in ("replay", "pqn"):
-        raise SystemExit(f"threefry_ab: row {text!r}; accepted: ENV:AGENT:LEARNER, LEARNER replay or pqn")
-    return text
+    return parse_train_row(text, "threefry_ab")
 
 
 def child(row: str, mode: str, chunks: int) -> dict:
-    env = dict(os.environ, **{ENV: mode})
-    out = subprocess.run(
-        [sys.executable, "-c", CHILD, row, str(chunks)], capture_output=True, text=True, env=env, timeout=1800
-    )
-    if out.returncode != 0:
-        raise SystemExit(f"threefry_ab: {row} ({mode}) failed: {out.stderr[-500:]}")
-    return json.loads(out.stdout.strip().splitlines()[-1])
+    return child_train_row(row, chunks, {ENV: mode}, "threefry_ab")
 
 
 def main(argv=None) -> None:

@@ -291,3 +291,41 @@ def baseline_train(commit: str, env: str, tiny: dict) -> dict:
     sha, row = at_commit(commit, BASELINE_SCRIPT, [env, json.dumps(tiny)])
     row.update(layer_update=f"fused @ {sha} (baseline)", baseline=sha)
     return row
+
+
+# One training row (``ENV:AGENT:LEARNER``: the cpu preset, one seed, one device) timed in a
+# fresh process, so that its environment (XLA_FLAGS, LFJAX_THREEFRY) is its own.
+ROW_CHILD = """
+import json, sys
+from benchmarks.timing import timed_chunks
+from lfjax.config import make_config
+env, agent, learner = sys.argv[1].split(":")
+steps = 16384 if learner == "pqn" else 8000
+cfg = make_config(env=env, preset="cpu", agent=agent, learner=learner, progress=False, data_shards=1,
+                  log_interval=steps, learning_starts=steps, total_steps=steps * (int(sys.argv[2]) + 4))
+r = timed_chunks(cfg, int(sys.argv[2]))
+print(json.dumps(dict(env_steps_per_s=r["env_steps_per_s"], first_chunk_s=r["first_chunk_s_incl_compile"])))
+"""
+
+
+def parse_train_row(text: str, who: str) -> str:
+    """``ENV:AGENT:LEARNER`` as given, or a one-line exit naming what is accepted."""
+    parts = text.split(":")
+    if len(parts) != 3 or parts[2] not in ("replay", "pqn"):
+        raise SystemExit(f"{who}: row {text!r}; accepted: ENV:AGENT:LEARNER, LEARNER replay or pqn")
+    return text
+
+
+def child_train_row(row: str, chunks: int, env_vars: dict, who: str) -> dict:
+    """:data:`ROW_CHILD` for ``row`` in a child process with ``env_vars`` added to the
+    environment: ``{env_steps_per_s, first_chunk_s}`` (the median of ``chunks`` train chunks)."""
+    out = subprocess.run(
+        [sys.executable, "-c", ROW_CHILD, row, str(chunks)],
+        capture_output=True,
+        text=True,
+        env=dict(os.environ, **env_vars),
+        timeout=1800,
+    )
+    if out.returncode != 0:
+        raise SystemExit(f"{who}: {row} ({env_vars}) failed: {out.stderr[-500:]}")
+    return json.loads(out.stdout.strip().splitlines()[-1])

@@ -451,3 +451,12 @@ def test_a_chain_is_its_products_and_tanhs():
     x, ws = chains.inputs(3, 4, 2, 1)
     want = jnp.tanh(jnp.tanh(x[0] @ ws[0, 0]) @ ws[0, 1])
     assert jnp.allclose(chains.chain(x[0], list(ws[0])), want)
+
+
+def test_xla_flags_ab_takes_flag_sets_and_refuses_what_is_not_a_flag():
+    from benchmarks.xla_flags_ab import flag_sets
+
+    assert flag_sets("--xla_a=1 --xla_b=2; --xla_c=true;") == ["--xla_a=1 --xla_b=2", "--xla_c=true"]
+    for bad in ("", "multi_thread=false", "--xla_a=1; -O2"):
+        with pytest.raises(SystemExit, match="accepted: XLA flags"):
+            flag_sets(bad)
