@@ -425,6 +425,26 @@ SWEEPS = {
             "mountain_car-lf-ctxzero": dict(env="mountain_car", total_steps=400_000, context_init="zero"),
         },
     ),
+    "asterix-pqn-width": Sweep(
+        "asterix-pqn-width",
+        "Why one LF cell of the stack's parameters (width 164) reaches 30.3 on Asterix on the replay-free "
+        "learner where the stack's bottom cell, as wide as 128 and reading only the observation "
+        "(ablations-pqn's lf-pqn-nofwd, whose cell 0 learns from its own loss alone), evaluates at 15.7: "
+        "the width, or the behaviour policy (the stack acts on the mean of its cells, the single cell on "
+        "itself; PQN learns from its own rollouts)? One cell of width 128, on ablations-pqn's settings: "
+        "near 30, the behaviour policy; near 16, the width.",
+        dict(
+            env="asterix",
+            agent="lf",
+            learner="pqn",
+            preset="cpu",
+            total_steps=10_000_000,
+            num_seeds=5,
+            checkpoint_every=2_000_000,
+            eval_every=2_000_000,
+        ),
+        {"single-128": dict(layers=(128,))},
+    ),
 }
 
 
