@@ -26,14 +26,13 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
-import sys
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from benchmarks.timing import interleaved_medians
+from benchmarks.timing import child_json, interleaved_medians
 
 
 def chain(x, ws):
@@ -76,8 +75,6 @@ def one_device_calls(rows: int, width: int, depth: int, reps: int) -> dict:
 
 
 def two_device_call(rows: int, width: int, depth: int, reps: int):
-    from jax.sharding import Mesh, NamedSharding, PartitionSpec
-
     mesh = Mesh(np.array(jax.devices()[:2]), ("d",))
     spec = PartitionSpec("d")
     x, ws = (jax.device_put(a, NamedSharding(mesh, spec)) for a in inputs(rows, width, depth, 2))
@@ -89,16 +86,8 @@ def two_device_call(rows: int, width: int, depth: int, reps: int):
 
 def child_two_devices(args) -> float:
     """The two-device row's median seconds, from a child process that has two host devices."""
-    flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=2".strip()
-    cmd = [sys.executable, "-m", "benchmarks.chains", "--child"] + [
-        f"--{k}={getattr(args, k)}" for k in ("rows", "width", "depth", "rounds", "reps")
-    ]
-    out = subprocess.run(
-        cmd, capture_output=True, text=True, env=dict(os.environ, XLA_FLAGS=flags, JAX_PLATFORMS="cpu"), timeout=900
-    )
-    if out.returncode != 0:
-        raise SystemExit(f"benchmarks.chains: the two-device child failed: {out.stderr[-400:]}")
-    return json.loads(out.stdout.strip().splitlines()[-1])["seconds"]
+    opts = [f"--{k}={getattr(args, k)}" for k in ("rows", "width", "depth", "rounds", "reps")]
+    return child_json("benchmarks.chains", ["--child", *opts], 2)["seconds"]
 
 
 def main(argv=None) -> dict:

@@ -32,8 +32,7 @@ import statistics
 import sys
 from pathlib import Path
 
-from benchmarks.seed_devices import child_json
-from benchmarks.timing import timed_chunks
+from benchmarks.timing import child_json, timed_chunks
 from lfjax.config import make_config
 
 

@@ -19,10 +19,9 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
 import sys
 
-from benchmarks.timing import timed_chunks
+from benchmarks.timing import child_json, timed_chunks
 from lfjax.config import make_config
 
 
@@ -31,16 +30,6 @@ def measure(env: str, agent: str, learner: str, seeds: int, devices: int, chunks
         env=env, agent=agent, learner=learner, preset="cpu", num_seeds=seeds, devices=devices, progress=False
     )
     return dict(devices=devices, **timed_chunks(cfg, chunks))
-
-
-def child_json(module: str, args: list[str], devices: int) -> dict:
-    """``python -m module args`` on ``devices`` forced host devices: its last stdout line as JSON."""
-    flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={devices}".strip()
-    env_vars = dict(os.environ, XLA_FLAGS=flags, JAX_PLATFORMS="cpu")
-    res = subprocess.run([sys.executable, "-m", module, *args], env=env_vars, capture_output=True, text=True)
-    if res.returncode != 0:
-        raise RuntimeError(f"{module} {' '.join(args)} (devices={devices}) failed: {res.stderr[-2000:]}")
-    return json.loads(res.stdout.strip().splitlines()[-1])
 
 
 def child(env: str, agent: str, learner: str, seeds: int, devices: int, chunks: int) -> dict:

@@ -293,6 +293,16 @@ def baseline_train(commit: str, env: str, tiny: dict) -> dict:
     return row
 
 
+def child_json(module: str, args: list[str], devices: int) -> dict:
+    """``python -m module args`` on ``devices`` forced host devices: its last stdout line as JSON."""
+    flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={devices}".strip()
+    env_vars = dict(os.environ, XLA_FLAGS=flags, JAX_PLATFORMS="cpu")
+    res = subprocess.run([sys.executable, "-m", module, *args], env=env_vars, capture_output=True, text=True)
+    if res.returncode != 0:
+        raise RuntimeError(f"{module} {' '.join(args)} (devices={devices}) failed: {res.stderr[-2000:]}")
+    return json.loads(res.stdout.strip().splitlines()[-1])
+
+
 # One training row (``ENV:AGENT:LEARNER``: the cpu preset, one seed, one device) timed in a
 # fresh process, so that its environment (XLA_FLAGS, LFJAX_THREEFRY) is its own.
 ROW_CHILD = """
