@@ -445,6 +445,31 @@ SWEEPS = {
         ),
         {"single-128": dict(layers=(128,))},
     ),
+    "asterix-pqn-act-on": Sweep(
+        "asterix-pqn-act-on",
+        "asterix-pqn-width found that the behaviour policy, not the width, holds the stack's bottom cell at ~16 "
+        "on Asterix on the replay-free learner (a lone 128-wide cell: 29.3): the stack acts on the mean of its "
+        "cells (act_on=mean), weak upper cells included, and every cell learns from those rollouts. Does the "
+        "stack acting on its bottom cell (act_on=bottom) bring cell 0 to a lone cell's ~29, and do the upper "
+        "cells, learning from cell 0's rollouts, then pass it (the per-cell eval heads)? act_on=top is the "
+        "other single-cell policy; nofwd-bottom is cell 0 without the loop through time, a lone cell in all "
+        "but the upper cells reading it (its cell 0 should match single-128's 29.3).",
+        dict(
+            env="asterix",
+            agent="lf",
+            learner="pqn",
+            preset="cpu",
+            total_steps=10_000_000,
+            num_seeds=5,
+            checkpoint_every=2_000_000,
+            eval_every=2_000_000,
+        ),
+        {
+            "stack-bottom": dict(act_on="bottom"),
+            "stack-top": dict(act_on="top"),
+            "nofwd-bottom": dict(act_on="bottom", forward_connections=False),
+        },
+    ),
 }
 
 

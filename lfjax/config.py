@@ -31,7 +31,7 @@ CHOICES = {
     "agent": AGENTS,
     "preset": PRESETS,
     "attention": ("lf", "ad"),
-    "act_on": ("top", "mean"),
+    "act_on": ("top", "mean", "bottom"),
     "loss": ("mse", "huber"),
     "optimizer": ("adam", "rmsprop", "radam"),
     "context": ("stored", "burn_in"),
@@ -73,7 +73,7 @@ class Config:
     num_heads: int = 8
     scaled_q: bool = False  # Q = <w, h> / sqrt(W) (lfjax.kernels.cells.CellSpec.scaled_q)
     q_scale: bool = False  # Q = exp(s) <w, h>, s learned per cell (lfjax.kernels.cells.CellSpec.q_scale)
-    act_on: str = "top"  # which Q acts: the top cell's or the mean of cells
+    act_on: str = "top"  # which Q acts: the top cell's, the mean of cells, or the bottom cell's
     # vmap: all cells' local gradients in one vmap over the (padded) layer axis;
     # loop: cell by cell at each cell's own widths; fused: loop, with the
     # gradient taken from the forward that gives the targets' context, and the

@@ -146,13 +146,16 @@ def test_forward_connections_off_ignores_the_context():
 
 def test_acting_on_mean_versus_top_cell():
     q = jnp.array([[0.0, 3.0], [1.0, 0.0]])  # cell0 prefers a1, cell1 (top) prefers a0
-    for act_on, expected in (("top", 0), ("mean", 1)):
+    for act_on, expected in (("top", 0), ("mean", 1), ("bottom", 1)):
         _, heads = policy_heads(2, act_on, per_cell=True)
         a = epsilon_greedy(jax.random.key(0), jnp.asarray(heads[0]) @ q, 0.0)
         assert int(a) == expected
     names, heads = policy_heads(3, "mean", per_cell=True)
     assert names == ("act", "cell0", "cell1", "cell2", "mean0-1", "mean0-2")
     np.testing.assert_allclose(heads[4], [0.5, 0.5, 0.0])
+    np.testing.assert_array_equal(policy_heads(3, "bottom", per_cell=False)[1], [[1.0, 0.0, 0.0]])
+    with pytest.raises(ValueError, match="act_on='best'"):
+        policy_heads(3, "best", per_cell=False)
 
 
 @pytest.mark.parametrize(

@@ -199,8 +199,12 @@ def policy_heads(num_cells: int, act_on: str, per_cell: bool) -> tuple[tuple[str
     act = np.zeros(num_cells, np.float32)
     if act_on == "mean":
         act[:] = 1.0 / num_cells
-    else:
+    elif act_on == "bottom":
+        act[0] = 1.0
+    elif act_on == "top":
         act[-1] = 1.0
+    else:
+        raise ValueError(f"act_on={act_on!r}: expected top, mean or bottom")
     names, rows = ["act"], [act]
     if per_cell and num_cells > 1:
         for i in range(num_cells):
