@@ -148,6 +148,14 @@ class Experiment:
     heads: tuple[str, ...] = ("lf", "ad")
     # judge the paper's claims: each of ``heads`` against its ``-nofwd`` and ``-single``
     claims: bool = False
+    # (variant, fraction of the budget's steps) for a variant trained for fewer steps than
+    # the budget's: its runs are their own (``-<steps>`` in the name), not shared
+    steps_scale: tuple[tuple[str, float], ...] = ()
+
+    def steps_for(self, game: str, variant: str, budget: str) -> int:
+        """The env steps of ``variant``'s run on ``game`` at ``budget`` (before the log interval's rounding)."""
+        full = BUDGETS[budget].steps_for(game, variant_learner(variant))
+        return int(full * dict(self.steps_scale).get(variant, 1.0))
 
     @property
     def learner(self) -> str:
@@ -179,14 +187,19 @@ EXPERIMENTS = {
         "ablations-pqn",
         ("seaquest", "asterix"),
         ("lf-pqn", "lf-pqn-nofwd", "lf-pqn-single", "ad-pqn", "ad-pqn-nofwd", "ad-pqn-single"),
-        "The ablations on the replay-free learner at its 10M steps: at the cpu budget's 1M replay steps the full"
-        " LF is still at ~1 on both games (nothing for an ablation to lose), on PQN's 10M it learns them;"
-        " every head evaluated at 5 points along each run",
+        "The ablations on the replay-free learner, LF's at its 10M steps and AD's at the paper's 5M (AD's update"
+        " costs ~5x LF's): at the cpu budget's 1M replay steps the full LF is still at ~1 on both games (nothing"
+        " for an ablation to lose), on PQN's 10M it learns them; every head evaluated at 5 points along each run",
         per_cell_games=("seaquest", "asterix"),
         min_seeds=5,
         eval_points=5,
         heads=("lf-pqn", "ad-pqn"),
         claims=True,
+        # AD at the paper's 5M MinAtar steps: its update costs ~5x LF's (8 heads reading the whole
+        # observation in every cell, MAC-bound: benchmarks/results/2026-12-23-vm-chunk-trace-ad-pqn-seaquest.md),
+        # 3.4 h per 5-seed run at 10M on the 2-core machine; each claim compares one agent's variants
+        # at one budget, so AD's verdicts compare like with like at its 5M and LF's at its 10M
+        steps_scale=(("ad-pqn", 0.5), ("ad-pqn-nofwd", 0.5), ("ad-pqn-single", 0.5)),
     ),
     "classic": Experiment(
         "classic",
@@ -239,10 +252,23 @@ class RunSpec:
     budget: str
     seeds: int = 0  # more than the budget's (Experiment.min_seeds); 0: the budget's
     eval_points: int = 0
+    steps: int = 0  # other than the budget's (Experiment.steps_scale); 0: the budget's
 
     @property
     def name(self) -> str:
-        return f"{self.game}-{self.variant}" + (f"-{self.seeds}seeds" if self.seeds else "")
+        return (
+            f"{self.game}-{self.variant}"
+            + (f"-{self.seeds}seeds" if self.seeds else "")
+            + (f"-{short_steps(self.steps)}" if self.steps else "")
+        )
+
+
+def short_steps(n: int) -> str:
+    """``5000000`` -> ``5M``, ``1500`` -> ``1500``: a step count as a run name's suffix."""
+    for unit, size in (("M", 1_000_000), ("k", 1_000)):
+        if n % size == 0:
+            return f"{n // size}{unit}"
+    return str(n)
 
 
 def run_dir(root: Path, spec: RunSpec) -> Path:
@@ -258,8 +284,14 @@ def runs_of(experiment: str, budget: str, games=None, variants=None) -> list[Run
         if bad:
             raise ValueError(f"{label}={','.join(bad)} not in experiment {experiment!r}; accepted: {','.join(allowed)}")
     seeds = exp.min_seeds if exp.min_seeds > BUDGETS[budget].num_seeds else 0
+    b = BUDGETS[budget]
+
+    def steps(g: str, v: str) -> int:
+        n = exp.steps_for(g, v, budget)
+        return 0 if n == b.steps_for(g, variant_learner(v)) else n
+
     return [
-        RunSpec(g, v, budget, seeds, exp.eval_points)
+        RunSpec(g, v, budget, seeds, exp.eval_points, steps(g, v))
         for g in exp.games
         if not games or g in games
         for v in exp.variants
@@ -280,7 +312,7 @@ def run_overrides(spec: RunSpec, single_width: bool = True) -> dict:
     b = BUDGETS[spec.budget]
     over = dict(VARIANTS[spec.variant])
     single = over.pop("single_cell", False)
-    steps = b.steps_for(spec.game, variant_learner(spec.variant))
+    steps = spec.steps or b.steps_for(spec.game, variant_learner(spec.variant))
     num_seeds = spec.seeds or b.num_seeds
     over.update(env=game_env(spec.game), preset=b.preset, total_steps=steps, num_seeds=num_seeds, progress=False)
     over.update(dict(b.extra))

@@ -23,7 +23,6 @@ from experiments.definitions import (
     MINATAR_GAMES,
     NUMPY_SUFFIX,
     VARIANTS,
-    RunSpec,
     base_game,
     run_dir,
     runs_of,
@@ -277,7 +276,7 @@ def experiment_section(root: Path, name: str, budget: str, figures: list[str]) -
     papers = ["paper AD", "paper DQN"] + (["MinAtar DQN"] if is_minatar else [])
     if pqn:  # set beside the paper's full budget (replay), and gymnax's PPO at 10M
         papers = [f"{p} (full budget)" for p in papers] + (["gymnax PPO, 10M"] if is_minatar else [])
-    head = ["game", "steps"] + list(exp.variants) + papers
+    head = ["game", "steps"] + [_variant_label(exp, v, budget) for v in exp.variants] + papers
     lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for g in exp.games:
         steps, task = b.steps_for(g, exp.learner), base_game(g)
@@ -298,9 +297,10 @@ def experiment_section(root: Path, name: str, budget: str, figures: list[str]) -
         "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     missing = []
+    specs = {(sp.game, sp.variant): sp for sp in runs_of(name, budget)}
     for (g, v), rec in runs.items():
         if rec is None or not rec.done:
-            missing.append((g, v, rec))
+            missing.append((specs[(g, v)], rec))
             continue
         s = rec.summary
         tr = train_return(rec)
@@ -331,7 +331,8 @@ def experiment_section(root: Path, name: str, budget: str, figures: list[str]) -
             "continues; finished runs are skipped, a partial one resumes, one on LunarLander starts over):",
             "",
         ]
-        for g, v, rec in missing:
+        for spec, rec in missing:
+            v = spec.variant
             total = rec.config["total_steps"] if rec else 0
             if rec is None:
                 state = "not started"
@@ -339,7 +340,7 @@ def experiment_section(root: Path, name: str, budget: str, figures: list[str]) -
                 state = rec.diverged
             else:
                 state = f"partial, {rec.steps_done:,} of {total:,} steps"
-            steps = b.steps_for(g, exp.learner)
+            steps = exp.steps_for(spec.game, v, budget)
             left = 1 - (rec.steps_done / steps if rec and not rec.diverged else 0)
             eta = ""
             if v in rates:
@@ -349,8 +350,19 @@ def experiment_section(root: Path, name: str, budget: str, figures: list[str]) -
                     more = f"{more.removesuffix(' min')}-{_minutes(work / slow)}"
                     speed = f"{slow:,.0f}-{fast:,.0f}"
                 eta = f"; ~{more} more at this budget's {v} rates ({n} finished: {speed} env steps/s)"
-            lines.append(f"- {RunSpec(g, v, budget, seeds if seeds > b.num_seeds else 0).name}: {state}{eta}")
+            lines.append(f"- {spec.name}: {state}{eta}")
     return lines + [""]
+
+
+def _variant_label(exp, variant: str, budget: str) -> str:
+    """A variant's column head: with its steps where they are not the games' (Experiment.steps_scale)."""
+    b = BUDGETS[budget]
+    own = {g: exp.steps_for(g, variant, budget) for g in exp.games}
+    if all(n == b.steps_for(g, exp.learner) for g, n in own.items()):
+        return variant
+    if len(set(own.values())) == 1:
+        return f"{variant} ({next(iter(own.values())) // 1000:,}k)"
+    return f"{variant} ({dict(exp.steps_scale)[variant]:g}x steps)"
 
 
 def beside_section(root: Path, name: str, budget: str, runs: dict) -> list[str]:
@@ -406,23 +418,29 @@ def claims_section(runs: dict, games, agents) -> list[str]:
         "compute). Difference of means with a 95% percentile-bootstrap interval over seeds; supported when the "
         "interval is above 0, not supported when below, else inconclusive at this budget.",
         "",
-        "| claim | game | agent | full | other | difference [95% CI] | verdict |",
-        "|---|---|---|---|---|---|---|",
+        "| claim | game | agent | full | other | difference [95% CI] | verdict | env steps |",
+        "|---|---|---|---|---|---|---|---|",
     ]
-    waiting = []
+    waiting, unequal = [], []
     for g in games:
         for agent in agents:
             full = runs.get((g, agent))
+            steps = f"{full.summary['total_steps']:,}" if full and full.summary.get("total_steps") else "-"
             for claim, what, suffix in CLAIMS:
                 other = runs.get((g, agent + suffix))
                 if not (full and full.done and other and other.done):
                     waiting.append(f"{claim} ({g}, {agent})")
                     continue
+                if full.summary.get("total_steps") != other.summary.get("total_steps"):
+                    # a difference of returns at two budgets is not the ablation's
+                    n, m = full.summary.get("total_steps"), other.summary.get("total_steps")
+                    unequal.append(f"{claim} ({g}, {agent}: {n:,} against {agent + suffix}'s {m:,} steps)")
+                    continue
                 a, b = train_return(full), train_return(other)
                 d = difference(a, b)
                 lines.append(
                     f"| {claim} ({what}) | {_title(g)} | {agent} | {_fmt(np.mean(a))} | {_fmt(np.mean(b))} "
-                    f"| {_fmt(d.diff)} [{_fmt(d.lo)}, {_fmt(d.hi)}] | {d.verdict()} |"
+                    f"| {_fmt(d.diff)} [{_fmt(d.lo)}, {_fmt(d.hi)}] | {d.verdict()} | {steps} |"
                 )
             if not (full and full.done):
                 waiting.append(f"upper cells ({g}, {agent})")
@@ -434,8 +452,10 @@ def claims_section(runs: dict, games, agents) -> list[str]:
             lines.append(
                 f"| the upper cells use what the lower compute ({cells[-1]} vs cell0, final eval) | {_title(g)} "
                 f"| {agent} | {_fmt(top.mean())} | {_fmt(bottom.mean())} | {_fmt(d.diff)} [{_fmt(d.lo)}, "
-                f"{_fmt(d.hi)}] | {d.verdict()} |"
+                f"{_fmt(d.hi)}] | {d.verdict()} | {steps} |"
             )
+    if unequal:
+        lines += ["", "Not compared (the runs' budgets differ): " + "; ".join(unequal) + "."]
     if waiting:
         lines += ["", "Waiting for runs: " + "; ".join(waiting) + "."]
     return lines + [""]

@@ -98,10 +98,16 @@ def test_definitions_cover_the_paper_grid():
     assert runs_of("ablations", "paper")[0].name == "seaquest-lf"  # 10 seeds already: shared with minatar
     # the same ablations on the replay-free learner: its 10M steps, 5 seeds, 5 evaluations
     pqn = {(s.game, s.variant): s for s in runs_of("ablations-pqn", "cpu")}
-    assert len(pqn) == 12 and pqn[("asterix", "ad-pqn-nofwd")].name == "asterix-ad-pqn-nofwd-5seeds"
-    over = run_overrides(pqn[("asterix", "ad-pqn-nofwd")])
+    assert len(pqn) == 12 and pqn[("asterix", "lf-pqn-nofwd")].name == "asterix-lf-pqn-nofwd-5seeds"
+    over = run_overrides(pqn[("asterix", "lf-pqn-nofwd")])
     assert (over["learner"], over["forward_connections"], over["num_seeds"]) == ("pqn", False, 5)
     assert (over["total_steps"], over["eval_every"]) == (10_000_000, 2_000_000)
+    # AD's at the paper's 5M (Experiment.steps_scale): runs of their own, named by their steps
+    assert pqn[("asterix", "ad-pqn-nofwd")].name == "asterix-ad-pqn-nofwd-5seeds-5M"
+    over = run_overrides(pqn[("asterix", "ad-pqn-nofwd")])
+    assert (over["agent"], over["total_steps"], over["eval_every"]) == ("ad", 5_000_000, 1_000_000)
+    assert run_overrides(RunSpec("asterix", "ad-pqn", "cpu"))["total_steps"] == 10_000_000  # the pqn experiment's
+    assert {s.steps for s in runs_of("pqn", "cpu")} == {0}
     # one cell as wide as gives the stack's parameter count, to the nearest width
     for spec in (
         abl[("seaquest", "lf-single")],
@@ -459,6 +465,14 @@ def test_claims_get_a_verdict_from_the_runs_they_compare():
     md = "\n".join(report.claims_section(runs, ["seaquest"], ("lf-pqn",)))
     assert "| Seaquest | lf-pqn | 12.0 | 20.0 | -8.0 [" in md and "| not supported |" in md
     assert "(seaquest, ad)" not in md
+    # runs at two budgets are not an ablation: listed, not judged
+    for r, n in ((full, 10_000), (runs[("seaquest", "lf-pqn-nofwd")], 5_000)):
+        r.summary["total_steps"] = n
+    md = "\n".join(report.claims_section(runs, ["seaquest"], ("lf-pqn",)))
+    assert "| forward connections carry what the lower cells need (full vs forward connections off) |" not in md
+    assert "Not compared (the runs' budgets differ): forward connections carry what the lower cells need" in md
+    assert "10,000 against lf-pqn-nofwd's 5,000 steps" in md
+    assert "| supported | 10,000 |" in md  # the upper cells: one run, judged, at its steps
 
 
 def test_the_context_section_judges_burn_in_against_stored_and_says_how_old_the_stored_contexts_are():
