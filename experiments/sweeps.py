@@ -553,13 +553,13 @@ def sweep_section(sweep: Sweep) -> list[str]:
     at = " / ".join(f"{p // 1000:,}k" for p in _points(sweep))
     lines += [
         f"| run | overrides | train return at {at} | train per seed | eval (eps 0.05) | greedy | "
-        "Q of the taken actions per cell, last row | status | wall |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "eval per cell (cell0 / cell1 / ...) | Q of the taken actions per cell, last row | status | wall |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for run, over in sweep.runs.items():
         out = run_dir(sweep.name, run)
         n = {**sweep.base, **over}.get("num_seeds", 1)  # a run may set its own
-        status, tr, ev, gr, wall = "not run", "-", "-", "-", "-"
+        status, tr, ev, gr, cells, wall = "not run", "-", "-", "-", "-", "-"
         if (out / "summary.json").is_file():
             s = json.loads((out / "summary.json").read_text())
             status = "done"
@@ -570,6 +570,7 @@ def sweep_section(sweep: Sweep) -> list[str]:
             tr = ", ".join(f"{x:.2f}" for x in per_seed)
             ev = f"{s['final_return_mean']:.2f}"
             gr = f"{s['greedy_return_mean']:.2f}" if "greedy_return_mean" in s else "-"
+            cells = _cell_evals(s)
             wall = f"{s['wall_seconds'] / 60:.0f} min"
         elif (out / "diverged.json").is_file():
             status = json.loads((out / "diverged.json").read_text())["message"]
@@ -579,8 +580,16 @@ def sweep_section(sweep: Sweep) -> list[str]:
         if status == "running or interrupted":
             status = f"at {_steps_done(out):,} steps (running, or stopped there)"
         q = _last_q(out, n) if out.is_dir() else "-"
-        lines.append(f"| {run} | `{_kv(over)}` | {curve} | {tr} | {ev} | {gr} | {q} | {status} | {wall} |")
+        lines.append(f"| {run} | `{_kv(over)}` | {curve} | {tr} | {ev} | {gr} | {cells} | {q} | {status} | {wall} |")
     return lines + [""]
+
+
+def _cell_evals(summary: dict) -> str:
+    """Mean over seeds of each cell's final evaluation alone (eps 0.05): which cell is best,
+    whichever acted; "-" for one cell (its only head is the acting one)."""
+    heads = summary.get("eval_return_per_head", {})
+    cells = sorted((h for h in heads if h.startswith("cell")), key=lambda h: int(h.removeprefix("cell")))
+    return " / ".join(f"{np.mean(heads[h]):.2f}" for h in cells) or "-"
 
 
 def _last_q(out: Path, num_seeds: int) -> str:

@@ -416,10 +416,12 @@ def test_a_diagnostic_sweep_runs_skips_and_reports(tmp_path, monkeypatch, capsys
     assert sweeps.main(["tinysweep"]) == 0
     summary = json.loads((tmp_path / "results" / "tinysweep" / "b" / "summary.json").read_text())
     assert summary["agent"] == "lf" and len(summary["train_return"]) == 2
+    per_cell = " / ".join(f"{np.mean(summary['eval_return_per_head'][c]):.2f}" for c in ("cell0", "cell1"))
     cfg = json.loads((tmp_path / "results" / "tinysweep" / "b" / "config.json").read_text())
     assert cfg["lr"] == 1e-3 and cfg["layers"] == [8, 6]
     md = (tmp_path / "SWEEPS.md").read_text()
     assert "| a | `` |" in md and "| b | `lr=0.001` |" in md and md.count("| done |") == 3
+    assert f"| {per_cell} |" in md  # b's two cells, each alone
     # a run with its own seed count is read with it: its curve and last Q are its metrics'
     one = tmp_path / "results" / "tinysweep" / "one"
     rows = [r for r in csv.DictReader(open(one / "metrics.csv"))]
