@@ -451,9 +451,10 @@ SWEEPS = {
         "on Asterix on the replay-free learner (a lone 128-wide cell: 29.3): the stack acts on the mean of its "
         "cells (act_on=mean), weak upper cells included, and every cell learns from those rollouts. Does the "
         "stack acting on its bottom cell (act_on=bottom) bring cell 0 to a lone cell's ~29, and do the upper "
-        "cells, learning from cell 0's rollouts, then pass it (the per-cell eval heads)? act_on=top is the "
-        "other single-cell policy; nofwd-bottom is cell 0 without the loop through time, a lone cell in all "
-        "but the upper cells reading it (its cell 0 should match single-128's 29.3).",
+        "cells, learning from cell 0's rollouts, then pass it (the per-cell eval heads)? nofwd-bottom is cell 0 "
+        "without the loop through time, a lone cell in all but the upper cells reading it (its cell 0 should "
+        "match single-128's 29.3; where stack-bottom's does not, the loop is what costs it); act_on=top is the "
+        "other single-cell policy.",
         dict(
             env="asterix",
             agent="lf",
@@ -466,8 +467,8 @@ SWEEPS = {
         ),
         {
             "stack-bottom": dict(act_on="bottom"),
-            "stack-top": dict(act_on="top"),
             "nofwd-bottom": dict(act_on="bottom", forward_connections=False),
+            "stack-top": dict(act_on="top"),
         },
     ),
 }
