@@ -224,3 +224,25 @@ def test_bfloat16_matmuls_take_the_float32_step_to_bfloat16_rounding(agent):
     cos = f32 @ bf16 / np.linalg.norm(f32) / np.linalg.norm(bf16)
     assert cos > 0.99, f"the bfloat16 step points elsewhere (cosine {cos:.4f})"
     assert np.any(f32 != bf16), "matmul_dtype=bfloat16 changed nothing"
+
+
+@pytest.mark.parametrize("learner", ["replay", "pqn"])
+def test_a_stack_without_the_loop_acting_on_its_bottom_cell_trains_it_as_a_lone_cell(learner):
+    # Cell 0 of a stack without forward connections reads only the observation and learns
+    # from its own loss; acting on it, the cells above change nothing it sees. So it must
+    # train bit for bit as one cell of its width: no error, and no data, crosses from above.
+    kw = dict(agent="lf", learner=learner, forward_connections=False, recurrent=False, act_on="bottom")
+    kw.update(total_steps=1200, learning_starts=400, log_interval=400)
+    if learner == "pqn":
+        kw.update(num_envs=4, rollout_steps=8, num_minibatches=2, num_epochs=1)
+    outs = {
+        n: jax.jit(make_train(tiny_cfg(layers=layers, **kw)))(jax.random.key(3))
+        for n, layers in (("stack", (8, 6, 6)), ("lone", (8,)))
+    }
+    stack, lone = outs["stack"], outs["lone"]
+    assert np.isfinite(np.asarray(lone.metrics.return_mean)).any()
+    np.testing.assert_array_equal(np.asarray(stack.metrics.return_mean), np.asarray(lone.metrics.return_mean))
+    np.testing.assert_array_equal(np.asarray(stack.metrics.loss[:, 0]), np.asarray(lone.metrics.loss[:, 0]))
+    np.testing.assert_array_equal(np.asarray(stack.eval.returns[0]), np.asarray(lone.eval.returns[0]))
+    # and the cells above did learn something of their own (not a stack of copies)
+    assert not np.array_equal(np.asarray(stack.metrics.loss[:, 1]), np.asarray(stack.metrics.loss[:, 0]))
