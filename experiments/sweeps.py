@@ -48,6 +48,19 @@ _BURN_IN = dict(context="burn_in", context_len=10)
 # yet is comparable with the ones made
 _EPS_BEFORE_S14 = dict(eps_fraction=0.1)
 
+# ablations-pqn's Asterix settings (5 seeds, 10M steps, an evaluation every 2M), for the
+# sweeps that take its runs apart
+_ASTERIX_PQN = dict(
+    env="asterix",
+    agent="lf",
+    learner="pqn",
+    preset="cpu",
+    total_steps=10_000_000,
+    num_seeds=5,
+    checkpoint_every=2_000_000,
+    eval_every=2_000_000,
+)
+
 SWEEPS = {
     "asterix": Sweep(
         "asterix",
@@ -433,16 +446,7 @@ SWEEPS = {
         "the width, or the behaviour policy (the stack acts on the mean of its cells, the single cell on "
         "itself; PQN learns from its own rollouts)? One cell of width 128, on ablations-pqn's settings: "
         "near 30, the behaviour policy; near 16, the width.",
-        dict(
-            env="asterix",
-            agent="lf",
-            learner="pqn",
-            preset="cpu",
-            total_steps=10_000_000,
-            num_seeds=5,
-            checkpoint_every=2_000_000,
-            eval_every=2_000_000,
-        ),
+        _ASTERIX_PQN,
         {"single-128": dict(layers=(128,))},
     ),
     "asterix-pqn-act-on": Sweep(
@@ -455,16 +459,7 @@ SWEEPS = {
         "without the loop through time, a lone cell in all but the upper cells reading it (its cell 0 should "
         "match single-128's 29.3; where stack-bottom's does not, the loop is what costs it); act_on=top is the "
         "other single-cell policy.",
-        dict(
-            env="asterix",
-            agent="lf",
-            learner="pqn",
-            preset="cpu",
-            total_steps=10_000_000,
-            num_seeds=5,
-            checkpoint_every=2_000_000,
-            eval_every=2_000_000,
-        ),
+        _ASTERIX_PQN,
         {
             "stack-bottom": dict(act_on="bottom"),
             "nofwd-bottom": dict(act_on="bottom", forward_connections=False),

@@ -597,3 +597,14 @@ def test_the_report_reads_the_newest_host_env_sitting_and_passes_over_quick_ones
     (tmp_path / "2026-12-18-vm-quick-host-env.json").write_text(json.dumps(dict(meta=dict(date="quick"))))
     got = report.latest_host_env(tmp_path)
     assert got["meta"]["date"] == "b" and got["file"] == "2026-12-17-vm-host-env.json"
+
+
+def test_every_diagnostic_sweep_run_is_a_valid_config():
+    from experiments import sweeps
+    from lfjax.config import make_config
+
+    for sweep in sweeps.SWEEPS.values():
+        assert sweep.runs, sweep.name
+        for run in sweep.runs:
+            cfg = make_config(sweeps.overrides(sweep, run))
+            assert cfg.progress is False, (sweep.name, run)
