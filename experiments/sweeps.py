@@ -466,6 +466,19 @@ SWEEPS = {
             "stack-top": dict(act_on="top"),
         },
     ),
+    "pqn-act-on": Sweep(
+        "pqn-act-on",
+        "Should the replay-free learner's LF act on its bottom cell? On Asterix acting on cell 0 instead of the "
+        "mean of the cells trains the stack to 23.7 against 9.9 (asterix-pqn-act-on, FINDINGS s.7), but the mean "
+        "was the better player on Breakout with replay and, at 3 seeds, on Seaquest pqn (55.1 against cell 0's "
+        "52.6). The pqn experiment's lf-pqn runs on the five games with act_on=bottom, the same 3 seeds and "
+        "settings: each row against RESULTS.md's <game>-lf-pqn (act_on=mean).",
+        dict(agent="lf", learner="pqn", preset="cpu", total_steps=10_000_000, num_seeds=3, checkpoint_every=2_000_000),
+        {
+            f"{game}-bottom": dict(env=game, act_on="bottom")
+            for game in ("breakout", "seaquest", "space_invaders", "freeway", "asterix")
+        },
+    ),
 }
 
 
