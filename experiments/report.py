@@ -425,7 +425,9 @@ def claims_section(runs: dict, games, agents) -> list[str]:
     for g in games:
         for agent in agents:
             full = runs.get((g, agent))
-            steps = f"{full.summary['total_steps']:,}" if full and full.summary.get("total_steps") else "-"
+            # a partial run (no summary yet) has no steps to give
+            done_steps = (full.summary or {}).get("total_steps") if full else None
+            steps = f"{done_steps:,}" if done_steps else "-"
             for claim, what, suffix in CLAIMS:
                 other = runs.get((g, agent + suffix))
                 if not (full and full.done and other and other.done):

@@ -475,6 +475,10 @@ def test_claims_get_a_verdict_from_the_runs_they_compare():
     assert "Not compared (the runs' budgets differ): forward connections carry what the lower cells need" in md
     assert "10,000 against lf-pqn-nofwd's 5,000 steps" in md
     assert "| supported | 10,000 |" in md  # the upper cells: one run, judged, at its steps
+    # a full run still going (no summary yet) waits, as its ablations do
+    partial = report.RunRecord("lf-pqn", "cpu", "seaquest", "lf-pqn", dict(num_seeds=5))
+    md = "\n".join(report.claims_section({("seaquest", "lf-pqn"): partial}, ["seaquest"], ("lf-pqn",)))
+    assert "Waiting for runs: forward connections carry what the lower cells need (seaquest, lf-pqn)" in md
 
 
 def test_the_context_section_judges_burn_in_against_stored_and_says_how_old_the_stored_contexts_are():
