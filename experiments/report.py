@@ -276,7 +276,8 @@ def experiment_section(root: Path, name: str, budget: str, figures: list[str]) -
     papers = ["paper AD", "paper DQN"] + (["MinAtar DQN"] if is_minatar else [])
     if pqn:  # set beside the paper's full budget (replay), and gymnax's PPO at 10M
         papers = [f"{p} (full budget)" for p in papers] + (["gymnax PPO, 10M"] if is_minatar else [])
-    head = ["game", "steps"] + [_variant_label(exp, v, budget) for v in exp.variants] + papers
+    specs = {(sp.game, sp.variant): sp for sp in runs_of(name, budget)}
+    head = ["game", "steps"] + [_variant_label(exp, v, specs.values()) for v in exp.variants] + papers
     lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for g in exp.games:
         steps, task = b.steps_for(g, exp.learner), base_game(g)
@@ -297,7 +298,6 @@ def experiment_section(root: Path, name: str, budget: str, figures: list[str]) -
         "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     missing = []
-    specs = {(sp.game, sp.variant): sp for sp in runs_of(name, budget)}
     for (g, v), rec in runs.items():
         if rec is None or not rec.done:
             missing.append((specs[(g, v)], rec))
@@ -354,14 +354,14 @@ def experiment_section(root: Path, name: str, budget: str, figures: list[str]) -
     return lines + [""]
 
 
-def _variant_label(exp, variant: str, budget: str) -> str:
-    """A variant's column head: with its steps where they are not the games' (Experiment.steps_scale)."""
-    b = BUDGETS[budget]
-    own = {g: exp.steps_for(g, variant, budget) for g in exp.games}
-    if all(n == b.steps_for(g, exp.learner) for g, n in own.items()):
+def _variant_label(exp, variant: str, specs) -> str:
+    """A variant's column head: with its steps where its runs' are not the budget's
+    (``RunSpec.steps``, set by :func:`runs_of` from Experiment.steps_scale)."""
+    own = {sp.steps for sp in specs if sp.variant == variant}
+    if own == {0}:
         return variant
-    if len(set(own.values())) == 1:
-        return f"{variant} ({next(iter(own.values())) // 1000:,}k)"
+    if len(own) == 1:
+        return f"{variant} ({own.pop() // 1000:,}k)"
     return f"{variant} ({dict(exp.steps_scale)[variant]:g}x steps)"
 
 
@@ -433,10 +433,12 @@ def claims_section(runs: dict, games, agents) -> list[str]:
                 if not (full and full.done and other and other.done):
                     waiting.append(f"{claim} ({g}, {agent})")
                     continue
-                if full.summary.get("total_steps") != other.summary.get("total_steps"):
+                other_steps = other.summary.get("total_steps")
+                if done_steps != other_steps:
                     # a difference of returns at two budgets is not the ablation's
-                    n, m = full.summary.get("total_steps"), other.summary.get("total_steps")
-                    unequal.append(f"{claim} ({g}, {agent}: {n:,} against {agent + suffix}'s {m:,} steps)")
+                    unequal.append(
+                        f"{claim} ({g}, {agent}: {done_steps:,} against {agent + suffix}'s {other_steps:,} steps)"
+                    )
                     continue
                 a, b = train_return(full), train_return(other)
                 d = difference(a, b)
