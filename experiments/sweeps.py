@@ -466,6 +466,18 @@ SWEEPS = {
             "stack-top": dict(act_on="top"),
         },
     ),
+    "asterix-pqn-input-skip": Sweep(
+        "asterix-pqn-input-skip",
+        "LF's upper cells never pass its bottom cell on Asterix on the replay-free learner, whichever cell acts "
+        "(asterix-pqn-act-on, FINDINGS s.7): an upper cell sees the observation only through the h of the cell "
+        "below. AD's cells also read the observation itself (input_skip), and on the pqn experiment's runs its "
+        "upper cells evaluate level with cell 0 (Asterix, 3 seeds: 22.1 / 19.1 / 22.2). Is the input skip what "
+        "lets the upper cells use what the lower compute? ablations-pqn's full LF (acting on the mean of its "
+        "cells) with every cell above the first also reading x_t: against asterix-lf-pqn-5seeds (9.9; final eval "
+        "9.9 / 7.7 / 6.6), cell by cell.",
+        _ASTERIX_PQN,
+        {"skip": dict(input_skip=True)},
+    ),
     "pqn-act-on": Sweep(
         "pqn-act-on",
         "Should the replay-free learner's LF act on its bottom cell? On Asterix acting on cell 0 instead of the "
