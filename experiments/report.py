@@ -26,6 +26,7 @@ from experiments.definitions import (
     base_game,
     run_dir,
     runs_of,
+    variant_learner,
 )
 from lfjax.config import wants_help
 
@@ -316,15 +317,12 @@ def experiment_section(root: Path, name: str, budget: str, figures: list[str]) -
             f"{_minutes(rec.wall_seconds)} | {s['total_steps'] * a.n / max(rec.wall_seconds, 1e-9):.0f} |"
         )
     if missing:
-        # variant -> env steps per second (all seeds, all sittings) of each of its finished runs:
-        # one variant's speed differs by game (AD's Seaquest runs at half its Breakout's), so the
-        # estimate is the range over the games it has finished, not the first one's rate
-        rates: dict[str, list[float]] = {}
-        for (_, v), rec in runs.items():
-            if rec is not None and rec.done and rec.wall_seconds > 0:
-                rates.setdefault(v, []).append(
-                    rec.summary["total_steps"] * len(rec.summary["final_return"]) / rec.wall_seconds
-                )
+        # env steps per second (all seeds, all sittings) of each finished run, by (game, variant)
+        rates = {
+            (g, v): rec.summary["total_steps"] * len(rec.summary["final_return"]) / rec.wall_seconds
+            for (g, v), rec in runs.items()
+            if rec is not None and rec.done and rec.wall_seconds > 0
+        }
         lines += [
             "",
             f"Still missing at budget `{budget}` (`python -m experiments.run {name} budget={budget}` "
@@ -342,16 +340,36 @@ def experiment_section(root: Path, name: str, budget: str, figures: list[str]) -
                 state = f"partial, {rec.steps_done:,} of {total:,} steps"
             steps = exp.steps_for(spec.game, v, budget)
             left = 1 - (rec.steps_done / steps if rec and not rec.diverged else 0)
-            eta = ""
-            if v in rates:
-                work, slow, fast, n = steps * seeds * left, min(rates[v]), max(rates[v]), len(rates[v])
-                more, speed = _minutes(work / fast), f"{fast:,.0f}"
-                if n > 1:  # "82-105 min"
-                    more = f"{more.removesuffix(' min')}-{_minutes(work / slow)}"
-                    speed = f"{slow:,.0f}-{fast:,.0f}"
-                eta = f"; ~{more} more at this budget's {v} rates ({n} finished: {speed} env steps/s)"
+            eta = _eta(rates, spec.game, v, steps * seeds * left)
             lines.append(f"- {spec.name}: {state}{eta}")
     return lines + [""]
+
+
+def _family(variant: str) -> tuple[str, str]:
+    return VARIANTS[variant]["agent"], variant_learner(variant)
+
+
+def _eta(rates: dict[tuple[str, str], float], game: str, variant: str, work: float) -> str:
+    """How long ``work`` env steps (all seeds) of ``variant`` on ``game`` take, from the finished
+    runs' rates (``(game, variant) -> env steps/s``), naming the runs it reads. One agent's speed
+    differs more by game than by variant (AD's Seaquest at about half its Asterix rate: the
+    observation is 1,000 wide against 400), so this game's finished runs of the same agent and
+    learner come first; without any, the variant's on the other games."""
+    same_game = {k: r for k, r in rates.items() if k[0] == game and _family(k[1]) == _family(variant)}
+    picked = same_game or {k: r for k, r in rates.items() if k[1] == variant}
+    if not picked:
+        return ""
+    slow, fast = min(picked.values()), max(picked.values())
+    more = _minutes(work / fast)
+    speed = f"{fast:,.0f}"
+    if len(picked) > 1:  # "82-105 min"
+        more, speed = f"{more.removesuffix(' min')}-{_minutes(work / slow)}", f"{slow:,.0f}-{fast:,.0f}"
+    family = " ".join(_family(variant))
+    if same_game:
+        source = f"the rate of {game}'s finished {family} runs ({', '.join(v for _, v in sorted(picked))})"
+    else:
+        source = f"{variant}'s rate on {', '.join(g for g, _ in sorted(picked))} (no {family} run on {game} yet)"
+    return f"; ~{more} more at {source}: {speed} env steps/s"
 
 
 def _variant_label(exp, variant: str, specs) -> str:

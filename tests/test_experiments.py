@@ -445,6 +445,18 @@ def test_difference_and_its_verdict_by_hand():
     assert difference([1.0, 2.0, 3.0, 4.0, 5.0], [0.0, 1.0, 2.0, 3.0, 4.0]).verdict() == "inconclusive at this budget"
 
 
+def test_a_missing_runs_estimate_reads_its_own_games_runs_of_the_agent_first_and_names_them():
+    rates = {("asterix", "ad-pqn"): 8000.0, ("seaquest", "ad-pqn"): 4000.0, ("seaquest", "lf-pqn"): 20000.0}
+    # this game's finished runs of the same agent and learner, not the variant's on another game
+    eta = report._eta(rates, "seaquest", "ad-pqn-nofwd", 4000.0 * 600)
+    assert eta == "; ~10 min more at the rate of seaquest's finished ad pqn runs (ad-pqn): 4,000 env steps/s"
+    # none on this game: the variant's own on the other games, said as such; two of them give a range
+    eta = report._eta(rates, "breakout", "ad-pqn", 4000.0 * 600)
+    want = "; ~5-10 min more at ad-pqn's rate on asterix, seaquest (no ad pqn run on breakout yet): 4,000-8,000"
+    assert eta == want + " env steps/s"
+    assert report._eta(rates, "freeway", "lf-pqn-single", 1e6) == ""  # nothing to go by: no estimate
+
+
 def test_claims_get_a_verdict_from_the_runs_they_compare():
     def rec(variant, train, heads=None):
         r = report.RunRecord(variant, "cpu", "seaquest", variant, dict(num_seeds=len(train)))
