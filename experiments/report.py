@@ -10,6 +10,7 @@ import csv
 import json
 import os
 import sys
+import textwrap
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -131,7 +132,10 @@ def _save(fig, path: Path, title: str) -> bool:
     """Title, layout, write (dpi 110) and close a figure; True (it was drawn)."""
     import matplotlib.pyplot as plt
 
-    fig.suptitle(title, fontsize=10)
+    # wrapped to the figure's width (~13 characters an inch at this size): a one-panel
+    # figure's title ran past both edges
+    width = max(20, int(fig.get_size_inches()[0] * 13))
+    fig.suptitle(textwrap.fill(title, width), fontsize=10)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
