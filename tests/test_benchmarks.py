@@ -272,6 +272,25 @@ def test_head_weights_times_both_forms_at_each_shape(capsys):
     assert all(r["einsum_us"] > 0 and r["head_weights_us"] > 0 for r in rows.values())
 
 
+def test_burn_in_ab_times_a_hoisted_burn_in_that_is_lfjaxs_to_float_rounding(capsys):
+    import jax.numpy as jnp
+
+    from benchmarks import burn_in_ab
+
+    # episode starts inside the windows: the hoisted loop must reset where lfjax's does
+    for agent in ("lf", "ad"):  # the observation in cell 0 only / in every cell (input skip)
+        _, _, spec, params, batch = burn_in_ab.setup(agent, "breakout", 6)
+        x, first = batch.obs[:, :-1].astype(jnp.float32), batch.is_first[:, :-1]
+        first = first.at[:, 4].set(True)
+        ref = burn_in_ab.lfjax_burn_in(params, spec, x, first)
+        got = burn_in_ab.hoisted(params, spec, x, first)
+        assert float(jnp.max(jnp.abs(got - ref))) < 1e-4 * (1 + float(jnp.max(jnp.abs(ref)))), agent
+        assert float(jnp.max(jnp.abs(got - burn_in_ab.hoisted(params, spec, x, first.at[:, 4].set(False))))) > 1e-3
+    assert burn_in_ab.main(["--agent", "lf", "--env", "breakout", "--batch", "4", "--rounds", "1", "--reps", "1"]) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert out["max_abs_diff"] < 1e-3 and out["update_ms"] > 0 and out["burn_in_ms"] > 0 and out["speedup"] > 0
+
+
 def test_matmul_shapes_times_every_shape_at_both_row_counts(capsys):
     from benchmarks import matmul_shapes
 
