@@ -320,6 +320,7 @@ def experiment_section(root: Path, name: str, budget: str, figures: list[str]) -
             f"{_fmt(a.mean)} ± {_fmt(a.se)} | {', '.join(_fmt(x) for x in s['final_return'])} | {greedy} | {met} | "
             f"{_minutes(rec.wall_seconds)} | {s['total_steps'] * a.n / max(rec.wall_seconds, 1e-9):.0f} |"
         )
+    lines += heads_table(runs)
     if missing:
         # env steps per second (all seeds, all sittings) of each finished run, by (game, variant)
         rates = {
@@ -347,6 +348,32 @@ def experiment_section(root: Path, name: str, budget: str, figures: list[str]) -
             eta = _eta(rates, spec.game, v, steps * seeds * left)
             lines.append(f"- {spec.name}: {state}{eta}")
     return lines + [""]
+
+
+def heads_table(runs: dict) -> list[str]:
+    """The final evaluation of every head of each finished run that has more than one (each
+    cell alone, the means of cells 0..i, the acting head), mean ± SE over seeds: the numbers
+    of the per-cell figures, and what a claim about the cells reads."""
+    recs = [r for r in runs.values() if r is not None and r.done and len(r.summary.get("eval_return_per_head", {})) > 1]
+    if not recs:
+        return []
+    heads = list(dict.fromkeys(h for r in recs for h in r.summary["eval_return_per_head"]))
+    lines = [
+        "",
+        "Final evaluation of every head (eps 0.05; each cell alone, the means of cells 0..i, and `act`, the"
+        " head the run acts on), mean ± SE over seeds:",
+        "",
+        "| run | " + " | ".join(heads) + " |",
+        "|---|" + "---|" * len(heads),
+    ]
+    for r in recs:
+        per = r.summary["eval_return_per_head"]
+        cells = []
+        for h in heads:
+            a = aggregate(per[h]) if h in per else None
+            cells.append("-" if a is None else f"{_fmt(a.mean)} ± {_fmt(a.se)}")
+        lines.append(f"| {r.name} | " + " | ".join(cells) + " |")
+    return lines
 
 
 def _family(variant: str) -> tuple[str, str]:

@@ -213,6 +213,7 @@ def test_tiny_experiment_writes_csvs_figure_and_table(tiny_root, name):
     if name == "ablations":
         assert (tiny_root / "ablations-tiny-heads-ad.png").stat().st_size > 1000
         assert "ablations-tiny-heads-ad.png" in md
+        assert "| asterix-ad-5seeds | " in md.split("Final evaluation of every head", 1)[1]  # its heads' table
     assert "Still missing at budget `tiny`" in md  # the slices leave runs out, and the table says so
 
 
@@ -491,6 +492,24 @@ def test_claims_get_a_verdict_from_the_runs_they_compare():
     partial = report.RunRecord("lf-pqn", "cpu", "seaquest", "lf-pqn", dict(num_seeds=5))
     md = "\n".join(report.claims_section({("seaquest", "lf-pqn"): partial}, ["seaquest"], ("lf-pqn",)))
     assert "Waiting for runs: forward connections carry what the lower cells need (seaquest, lf-pqn)" in md
+
+
+def test_the_heads_table_gives_every_heads_final_eval_of_the_runs_with_more_than_one():
+    def rec(name, heads):
+        r = report.RunRecord(name, "cpu", "seaquest", name, {})
+        r.summary = dict(eval_return_per_head=heads)
+        return r
+
+    runs = {
+        ("seaquest", "lf"): rec("seaquest-lf", {"act": [4.0, 6.0], "cell0": [1.0, 3.0], "cell1": [2.0, 2.0]}),
+        ("seaquest", "dqn"): rec("seaquest-dqn", {"act": [9.0, 9.0]}),  # one head: nothing to set apart
+        ("seaquest", "ad"): None,
+    }
+    md = "\n".join(report.heads_table(runs))
+    assert "| run | act | cell0 | cell1 |" in md
+    assert "| seaquest-lf | 5.0 ± 1.0 | 2.0 ± 1.0 | 2.0 ± 0.0 |" in md  # mean ± SE over the seeds, by hand
+    assert "seaquest-dqn" not in md
+    assert report.heads_table({("seaquest", "dqn"): runs[("seaquest", "dqn")]}) == []
 
 
 def test_the_context_section_judges_burn_in_against_stored_and_says_how_old_the_stored_contexts_are():
