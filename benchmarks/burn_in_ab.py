@@ -27,7 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from benchmarks.timing import interleaved_medians
+from benchmarks.timing import interleaved_medians, updates_in_scan
 from lfjax.agents import make_agent
 from lfjax.agents.lf import net_spec
 from lfjax.config import make_config
@@ -125,16 +125,7 @@ def programs(ag, spec, params, batch_t, reps: int) -> dict:
         return lambda: jax.block_until_ready(run(params, x))
 
     opt = ag.init_opt(params)
-
-    @jax.jit
-    def updates(params, opt):
-        def body(c, _):
-            p, o = c
-            p, o, _ = ag.update(p, p, o, batch_t)
-            return (p, o), None
-
-        return jax.lax.scan(body, (params, opt), None, length=reps)[0]
-
+    updates = updates_in_scan(ag, batch_t, reps)
     out = {"update": lambda: jax.block_until_ready(updates(params, opt))}
     out["burn_in"] = scan_of(lfjax_burn_in)
     out["hoisted"] = scan_of(hoisted)
