@@ -13,9 +13,10 @@ interleaved rounds of ``--reps`` calls in one program each: the preset's whole u
 with burn-in, ``burn_in`` as lfjax runs it, and the hoisted form. One JSON line: the
 median milliseconds of each, burn-in's share of the update, and burn-in / hoisted.
 
-The hoisted form is not lfjax's: measured 1.09-1.16x on burn-in alone at AD's cpu
-preset (2026-12-24, 38th session), ~4% of the update; the loop's 30 small cell steps
-(products, LayerNorm, the episode-start resets) are what burn-in costs, not its MACs.
+The hoisted form is not lfjax's: measured 1.11x on AD's burn-in (1.23x in another
+sitting) and 1.03x on LF's at the cpu preset, 2-4% of an update (2026-12-24, 38th
+session; ``benchmarks/results/2026-12-24-dropped/burn-in-ab.jsonl``): the loop's 30 small
+cell steps (products, LayerNorm, the episode-start resets) are what burn-in costs, not its MACs.
 """
 
 from __future__ import annotations
@@ -69,7 +70,7 @@ def hoisted(params, spec: NetSpec, x_seq: jax.Array, is_first: jax.Array) -> jax
             w = spec.widths[l]
             z = pre[l] + p["b_in"] if l in pre else p["b_in"]
             for name, rows in rest:
-                src = {"below": below, "above_tm1": h[:, min(l + 1, spec.num_cells - 1)], "own_tm1": h[:, l]}[name]
+                src = below if name == "below" else h[:, l + 1 if name == "above_tm1" else l]
                 z = z + src[:, : rows.shape[0]] @ rows
             h_l = jax.nn.relu(z)
             if spec.cell.layer_norm:
