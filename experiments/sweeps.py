@@ -478,6 +478,24 @@ SWEEPS = {
         _ASTERIX_PQN,
         {"skip": dict(input_skip=True)},
     ),
+    "asterix-pqn-ad-parts": Sweep(
+        "asterix-pqn-ad-parts",
+        "The input skip alone does not keep LF's upper cells level with its bottom cell on Asterix on the "
+        "replay-free learner (asterix-pqn-input-skip: final eval 10.2 / 8.8 / 7.9), where AD's are level "
+        "(FINDINGS s.8). On this learner LF and AD differ in four more things: AD's cells read their own "
+        "h_{t-1} (recurrent), weigh the actions with 8 heads computed from their input (attention=ad), do not "
+        "scale Q by 1/sqrt(width) (scaled_q=false) and are narrower (64, 48, 48). ablations-pqn's full LF "
+        "with one of AD's parts at a time, and all of the cell's at LF's widths (ad-cell), cell by cell against "
+        "asterix-lf-pqn-5seeds (9.9; final eval 9.9 / 7.7 / 6.6). attention=ad costs ~5x LF's update "
+        "(benchmarks/NOTES.md): its two runs take hours on the 2-core machine, the other two ~30 min.",
+        _ASTERIX_PQN,
+        {
+            "recurrent": dict(recurrent=True),
+            "unscaled": dict(scaled_q=False),
+            "ad-attention": dict(attention="ad"),
+            "ad-cell": dict(input_skip=True, recurrent=True, attention="ad", scaled_q=False),
+        },
+    ),
     "pqn-act-on": Sweep(
         "pqn-act-on",
         "Should the replay-free learner's LF act on its bottom cell? On Asterix acting on cell 0 instead of the "
