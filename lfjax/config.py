@@ -398,6 +398,9 @@ def preset_overrides(agent: str, preset: str, family: str) -> dict:
 # ---------------------------------------------------------------------------
 
 _FIELDS = {f.name: f for f in dataclasses.fields(Config)}
+# Settings that enter the computation only as numbers (not as shapes, loop lengths or
+# branches), so that tracing them is exact: what ``sweep.KEY=...`` accepts (lfjax.hyper)
+SWEEPABLE = ("lr", "gamma", "eps_start", "eps_end", "eps_fraction")
 _TYPES = typing.get_type_hints(Config)
 
 
@@ -542,8 +545,6 @@ def parse_args(args: list[str], fields: dict[str, type], example: str) -> dict:
 
 
 def _parse_sweep_axis(name: str, raw) -> tuple[str, tuple[float, ...]]:
-    from lfjax.hyper import SWEEPABLE
-
     if name not in SWEEPABLE:
         raise ConfigError(f"sweep.{name}: cannot be swept; sweepable (traced) keys: {', '.join(SWEEPABLE)}")
     if isinstance(raw, str):

@@ -16,10 +16,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-# Settings that enter the computation only as numbers (not as shapes, loop
-# lengths or branches), so that tracing them is exact.
-SWEEPABLE = ("lr", "gamma", "eps_start", "eps_end", "eps_fraction")
-
 
 class Hyper(NamedTuple):
     """Per-run traced settings (``[]`` each; ``[R]`` batched over runs)."""

@@ -12,9 +12,9 @@ import jax
 import numpy as np
 import pytest
 
-from lfjax.config import ConfigError, make_config, parse_overrides
+from lfjax.config import SWEEPABLE, ConfigError, make_config, parse_overrides
 from lfjax.drivers.sharding import COLLECTIVE_TIMEOUT_S, devices_for, with_collective_timeout
-from lfjax.hyper import from_config, run_grid
+from lfjax.hyper import Hyper, from_config, run_grid
 from lfjax.train import make_train, seed_keys
 from tests.helpers import cli_check, cli_env, cli_train, tiny_cfg
 
@@ -90,6 +90,11 @@ def test_hyper_defaults_are_the_config():
     cfg = tiny_cfg(lr=2e-3, gamma=0.9)
     h = from_config(cfg)
     assert float(h.lr) == np.float32(2e-3) and float(h.gamma) == np.float32(0.9)
+
+
+def test_the_sweepable_keys_are_the_traced_ones():
+    # the CLI accepts sweep.KEY for exactly the settings a Hyper record traces
+    assert SWEEPABLE == Hyper._fields
 
 
 # ---------------------------------------------------------------------------

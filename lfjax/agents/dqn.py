@@ -10,6 +10,7 @@ import jax
 import jax.numpy as jnp
 
 from lfjax.agents.base import Agent, UpdateMetrics, apply_updates, count_params, make_optimizer, mean_over_shards
+from lfjax.errors import ConfigError
 from lfjax.kernels import losses
 from lfjax.kernels.cells import layer_norm
 from lfjax.kernels.dense import dense, dense_dot_general
@@ -116,8 +117,6 @@ def matched_widths(target: int, obs_dim: int, num_actions: int, shape: Sequence[
 def make_dqn_agent(cfg, obs_dim: int, obs_shape: tuple[int, ...], num_actions: int, lf_params: int) -> Agent:
     if cfg.agent == "dqn_minatar":
         if len(obs_shape) != 3:
-            from lfjax.config import ConfigError
-
             raise ConfigError(
                 f"agent=dqn_minatar needs an image observation (MinAtar); env={cfg.env} has shape {obs_shape}"
             )
