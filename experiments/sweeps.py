@@ -36,6 +36,9 @@ class Sweep:
     base: dict
     runs: dict  # run name -> overrides on top of base
     curve_at: tuple[int, ...] = ()  # env steps the report reads the training return at; () = 25/50/75/100%
+    # a finished run directory under results/ that every run is set against in the report
+    # (its seeds, steps and settings but the overrides): differences with their intervals
+    against: str = ""
 
 
 # dqn_minatar's own settings, for moving the matched MLP DQN onto them one at a time
@@ -60,6 +63,8 @@ _ASTERIX_PQN = dict(
     checkpoint_every=2_000_000,
     eval_every=2_000_000,
 )
+# the run those sweeps change: ablations-pqn's full LF on Asterix (experiments.run ablations-pqn)
+_ASTERIX_PQN_RUN = "runs/cpu/asterix-lf-pqn-5seeds"
 
 SWEEPS = {
     "asterix": Sweep(
@@ -448,6 +453,7 @@ SWEEPS = {
         "near 30, the behaviour policy; near 16, the width.",
         _ASTERIX_PQN,
         {"single-128": dict(layers=(128,))},
+        against=_ASTERIX_PQN_RUN,
     ),
     "asterix-pqn-act-on": Sweep(
         "asterix-pqn-act-on",
@@ -465,6 +471,7 @@ SWEEPS = {
             "nofwd-bottom": dict(act_on="bottom", forward_connections=False),
             "stack-top": dict(act_on="top"),
         },
+        against=_ASTERIX_PQN_RUN,
     ),
     "asterix-pqn-input-skip": Sweep(
         "asterix-pqn-input-skip",
@@ -477,6 +484,7 @@ SWEEPS = {
         "9.9 / 7.7 / 6.6), cell by cell.",
         _ASTERIX_PQN,
         {"skip": dict(input_skip=True)},
+        against=_ASTERIX_PQN_RUN,
     ),
     "asterix-pqn-ad-parts": Sweep(
         "asterix-pqn-ad-parts",
@@ -495,6 +503,7 @@ SWEEPS = {
             "ad-attention": dict(attention="ad"),
             "ad-cell": dict(input_skip=True, recurrent=True, attention="ad", scaled_q=False),
         },
+        against=_ASTERIX_PQN_RUN,
     ),
     "pqn-act-on": Sweep(
         "pqn-act-on",
@@ -620,6 +629,57 @@ def sweep_section(sweep: Sweep) -> list[str]:
             status = f"at {_steps_done(out):,} steps (running, or stopped there)"
         q = _last_q(out, n) if out.is_dir() else "-"
         lines.append(f"| {run} | `{_kv(over)}` | {curve} | {tr} | {ev} | {gr} | {cells} | {q} | {status} | {wall} |")
+    return lines + [""] + (against_section(sweep) if sweep.against else [])
+
+
+def _per_seed(summary: dict) -> dict[str, np.ndarray]:
+    """A finished run's per-seed scores: ``train`` (the paper's metric) and each cell's
+    final evaluation alone (``cell0``, ``cell1``, ...)."""
+    heads = summary.get("eval_return_per_head", {})
+    out = {"train": np.asarray(summary["train_return"], float)}
+    out.update({h: np.asarray(heads[h], float) for h in heads if h.startswith("cell")})
+    return out
+
+
+def _ci(d) -> str:
+    return f"{d.diff:+.2f} [{d.lo:.2f}, {d.hi:.2f}]"
+
+
+def against_section(sweep: Sweep) -> list[str]:
+    """Each finished run of ``sweep`` against its ``against`` run: the training return's and
+    each cell's final evaluation's difference of means (run minus ``against``, seeds resampled
+    within each run), and within each run its top cell against its cell 0 (paired by seed),
+    with 95% percentile-bootstrap intervals (:func:`experiments.aggregate.difference`)."""
+    from experiments.aggregate import difference
+
+    ref_dir = ROOT / sweep.against
+    if not (ref_dir / "summary.json").is_file():
+        return [f"Against `{sweep.against}`: not finished, no comparison.", ""]
+    ref = _per_seed(json.loads((ref_dir / "summary.json").read_text()))
+    cells = sorted((k for k in ref if k.startswith("cell")), key=lambda h: int(h.removeprefix("cell")))
+    top = cells[-1] if len(cells) > 1 else None
+
+    def within(scores: dict) -> str:
+        if not top or top not in scores:
+            return "-"
+        return _ci(difference(scores[top] - scores["cell0"], np.zeros_like(scores["cell0"])))
+
+    ref_cells = " / ".join(f"{ref[c].mean():.2f}" for c in cells)
+    lines = [
+        f"Against `{sweep.against}` (train {ref['train'].mean():.2f}; final eval per cell {ref_cells}; "
+        f"its {top or 'top cell'} vs cell0 {within(ref)}): each run minus it, and each run's top cell minus its "
+        "cell0 (paired by seed); 95% percentile-bootstrap intervals over seeds.",
+        "",
+        "| run | train | " + " | ".join(cells) + f" | {top or 'top'} vs cell0, within the run |",
+        "|---|---|" + "---|" * len(cells) + "---|",
+    ]
+    for run in sweep.runs:
+        path = run_dir(sweep.name, run) / "summary.json"
+        if not path.is_file():
+            continue
+        mine = _per_seed(json.loads(path.read_text()))
+        diffs = [_ci(difference(mine[k], ref[k])) if k in mine else "-" for k in ("train", *cells)]
+        lines.append(f"| {run} | " + " | ".join(diffs) + f" | {within(mine)} |")
     return lines + [""]
 
 

@@ -436,6 +436,32 @@ def test_a_diagnostic_sweep_runs_skips_and_reports(tmp_path, monkeypatch, capsys
     assert sweeps.main(["tinysweep", "nope"]) == 2
 
 
+def test_a_sweeps_runs_against_its_reference_run_by_hand(tmp_path, monkeypatch):
+    from experiments import sweeps
+
+    def put(path, train, cells):
+        path.mkdir(parents=True)
+        heads = {f"cell{i}": c for i, c in enumerate(cells)} | {"act": train}
+        (path / "summary.json").write_text(json.dumps(dict(train_return=train, eval_return_per_head=heads)))
+
+    monkeypatch.setattr(sweeps, "ROOT", tmp_path)
+    sweep = sweeps.Sweep("s", "?", dict(total_steps=100), {"up": dict(lr=1.0), "todo": dict(lr=2.0)}, against="ref")
+    put(tmp_path / "ref", [1.0, 1.0, 1.0], [[2.0, 2.0, 2.0], [1.0, 1.0, 1.0]])
+    put(tmp_path / "s" / "up", [4.0, 4.0, 4.0], [[3.0, 4.0, 5.0], [5.0, 6.0, 7.0]])
+    md = "\n".join(sweeps.against_section(sweep))
+    # constant differences: the interval is the difference itself
+    assert "train 1.00; final eval per cell 2.00 / 1.00; its cell1 vs cell0 -1.00 [-1.00, -1.00]" in md
+    assert "| run | train | cell0 | cell1 | cell1 vs cell0, within the run |" in md
+    # up minus ref: train +3; cell0 +2 (its seeds spread, so a real interval); cell1 +5; within up: cell1 - cell0 = +2
+    row = next(line for line in md.splitlines() if line.startswith("| up |"))
+    train, cell0, cell1, within = (c.strip() for c in row.split("|")[2:6])
+    assert train == "+3.00 [3.00, 3.00]" and cell1.startswith("+5.00 [") and within == "+2.00 [2.00, 2.00]"
+    assert cell0.startswith("+2.00 [") and cell0 != "+2.00 [2.00, 2.00]"
+    assert "| todo |" not in md  # not finished: no row
+    (tmp_path / "ref" / "summary.json").unlink()
+    assert sweeps.against_section(sweep)[0] == "Against `ref`: not finished, no comparison."
+
+
 def test_difference_and_its_verdict_by_hand():
     from experiments.aggregate import difference
 
