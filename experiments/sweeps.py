@@ -577,10 +577,10 @@ def _curve(out: Path, num_seeds: int, points: tuple[int, ...]) -> list[str]:
         return ["-"] * len(points)
     total = json.loads((out / "config.json").read_text())["total_steps"]
     chunk = max(1, int(m["env_steps"][0, 0]))
-    n_chunks = max(1, round(total / chunk))
+    n_chunks = max(1, total // chunk)  # lfjax rounds total_steps down to whole log intervals
     cols = []
     for step in points:
-        upto = int(round(min(step, total) / chunk))  # a run rounded down to whole intervals ends before total
+        upto = min(int(round(min(step, total) / chunk)), n_chunks)  # a point past the rounded end: the end
         if upto > m["episodes"].shape[1] or upto < 1:
             cols.append("-")
             continue

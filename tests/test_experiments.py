@@ -462,6 +462,20 @@ def test_a_sweeps_runs_against_its_reference_run_by_hand(tmp_path, monkeypatch):
     assert sweeps.against_section(sweep)[0] == "Against `ref`: not finished, no comparison."
 
 
+def test_a_sweeps_curve_ends_at_the_runs_rounded_end_with_the_summarys_window(tmp_path):
+    from experiments import sweeps
+    from lfjax.io.store import train_returns
+
+    # 2,080 steps asked, rounded down to 20 chunks of 100: the last point reads the last chunk,
+    # each point over the summary's window (ceil(5% of 20 chunks) = 1 chunk, not 2 of a rounded-up 21)
+    (tmp_path / "config.json").write_text(json.dumps(dict(total_steps=2080)))
+    rows = ["seed,env_steps,episodes,return_mean"]
+    rows += [f"0,{100 * (i + 1)},1,{float(i)}" for i in range(20)]
+    (tmp_path / "metrics.csv").write_text("\n".join(rows) + "\n")
+    curve = sweeps._curve(tmp_path, 1, (1000, 2080))
+    assert curve == ["9.00", "19.00"] and float(curve[-1]) == train_returns(tmp_path / "metrics.csv", 1)[0]
+
+
 def test_difference_and_its_verdict_by_hand():
     from experiments.aggregate import difference
 
