@@ -25,6 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
+from experiments.aggregate import difference
+
 ROOT = Path(__file__).resolve().parent / "results"
 MD = Path(__file__).resolve().parent / "SWEEPS.md"
 
@@ -641,6 +643,10 @@ def _per_seed(summary: dict) -> dict[str, np.ndarray]:
     return out
 
 
+def _cells(scores: dict) -> list[str]:
+    return sorted((k for k in scores if k.startswith("cell")), key=lambda h: int(h.removeprefix("cell")))
+
+
 def _ci(d) -> str:
     return f"{d.diff:+.2f} [{d.lo:.2f}, {d.hi:.2f}]"
 
@@ -650,27 +656,25 @@ def against_section(sweep: Sweep) -> list[str]:
     each cell's final evaluation's difference of means (run minus ``against``, seeds resampled
     within each run), and within each run its top cell against its cell 0 (paired by seed),
     with 95% percentile-bootstrap intervals (:func:`experiments.aggregate.difference`)."""
-    from experiments.aggregate import difference
-
     ref_dir = ROOT / sweep.against
     if not (ref_dir / "summary.json").is_file():
         return [f"Against `{sweep.against}`: not finished, no comparison.", ""]
     ref = _per_seed(json.loads((ref_dir / "summary.json").read_text()))
-    cells = sorted((k for k in ref if k.startswith("cell")), key=lambda h: int(h.removeprefix("cell")))
-    top = cells[-1] if len(cells) > 1 else None
+    cells = _cells(ref)
 
     def within(scores: dict) -> str:
-        if not top or top not in scores:
+        own = _cells(scores)  # the run's own top cell: a run may have other layers than ``against``
+        if len(own) < 2:
             return "-"
-        return _ci(difference(scores[top] - scores["cell0"], np.zeros_like(scores["cell0"])))
+        return _ci(difference(scores[own[-1]] - scores["cell0"], np.zeros_like(scores["cell0"])))
 
     ref_cells = " / ".join(f"{ref[c].mean():.2f}" for c in cells)
     lines = [
         f"Against `{sweep.against}` (train {ref['train'].mean():.2f}; final eval per cell {ref_cells}; "
-        f"its {top or 'top cell'} vs cell0 {within(ref)}): each run minus it, and each run's top cell minus its "
+        f"its top cell vs cell0 {within(ref)}): each run minus it, and each run's top cell minus its "
         "cell0 (paired by seed); 95% percentile-bootstrap intervals over seeds.",
         "",
-        "| run | train | " + " | ".join(cells) + f" | {top or 'top'} vs cell0, within the run |",
+        "| run | train | " + " | ".join(cells) + " | top cell vs cell0, within the run |",
         "|---|---|" + "---|" * len(cells) + "---|",
     ]
     for run in sweep.runs:

@@ -450,14 +450,18 @@ def test_a_sweeps_runs_against_its_reference_run_by_hand(tmp_path, monkeypatch):
     put(tmp_path / "s" / "up", [4.0, 4.0, 4.0], [[3.0, 4.0, 5.0], [5.0, 6.0, 7.0]])
     md = "\n".join(sweeps.against_section(sweep))
     # constant differences: the interval is the difference itself
-    assert "train 1.00; final eval per cell 2.00 / 1.00; its cell1 vs cell0 -1.00 [-1.00, -1.00]" in md
-    assert "| run | train | cell0 | cell1 | cell1 vs cell0, within the run |" in md
+    assert "train 1.00; final eval per cell 2.00 / 1.00; its top cell vs cell0 -1.00 [-1.00, -1.00]" in md
+    assert "| run | train | cell0 | cell1 | top cell vs cell0, within the run |" in md
     # up minus ref: train +3; cell0 +2 (its seeds spread, so a real interval); cell1 +5; within up: cell1 - cell0 = +2
     row = next(line for line in md.splitlines() if line.startswith("| up |"))
     train, cell0, cell1, within = (c.strip() for c in row.split("|")[2:6])
     assert train == "+3.00 [3.00, 3.00]" and cell1.startswith("+5.00 [") and within == "+2.00 [2.00, 2.00]"
     assert cell0.startswith("+2.00 [") and cell0 != "+2.00 [2.00, 2.00]"
     assert "| todo |" not in md  # not finished: no row
+    # a run of three cells: its own top cell (cell2) against its cell0, its cell2 no column of the reference's
+    put(tmp_path / "s" / "todo", [1.0, 1.0, 1.0], [[1.0, 1.0, 1.0], [0.0, 0.0, 0.0], [4.0, 4.0, 4.0]])
+    row = next(line for line in sweeps.against_section(sweep) if line.startswith("| todo |"))
+    assert row.endswith("| +3.00 [3.00, 3.00] |") and row.count("|") == 6
     (tmp_path / "ref" / "summary.json").unlink()
     assert sweeps.against_section(sweep)[0] == "Against `ref`: not finished, no comparison."
 
