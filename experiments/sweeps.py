@@ -644,6 +644,7 @@ def _per_seed(summary: dict) -> dict[str, np.ndarray]:
 
 
 def _cells(scores: dict) -> list[str]:
+    """The ``cellN`` keys of ``scores`` in cell order (cell10 after cell9)."""
     return sorted((k for k in scores if k.startswith("cell")), key=lambda h: int(h.removeprefix("cell")))
 
 
@@ -691,8 +692,7 @@ def _cell_evals(summary: dict) -> str:
     """Mean over seeds of each cell's final evaluation alone (eps 0.05): which cell is best,
     whichever acted; "-" for one cell (its only head is the acting one)."""
     heads = summary.get("eval_return_per_head", {})
-    cells = sorted((h for h in heads if h.startswith("cell")), key=lambda h: int(h.removeprefix("cell")))
-    return " / ".join(f"{np.mean(heads[h]):.2f}" for h in cells) or "-"
+    return " / ".join(f"{np.mean(heads[h]):.2f}" for h in _cells(heads)) or "-"
 
 
 def _last_q(out: Path, num_seeds: int) -> str:
