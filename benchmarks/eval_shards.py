@@ -10,7 +10,9 @@ episodes, as the run's own final evaluation does; a fresh one ends them in a few
 steps. Each commit runs from a temporary git worktree (the baseline's way,
 :func:`benchmarks.timing.at_commit`) with the run's CPU split, loads the run's
 parameters into a fresh state, compiles the evaluation once and times it
-``repeats`` times; ``--one-device`` adds the first commit at ``data_shards=1``.
+``repeats`` times; ``--one-device`` adds the first commit at ``data_shards=1``;
+``--seeds N`` evaluates the run's first N seeds only (a 5-seed AD run on Seaquest
+evaluates for minutes).
 The rounds alternate the order, so that a drift of the machine falls on all rows
 alike. Nothing else should run while it does.
 """
@@ -28,7 +30,7 @@ from benchmarks.timing import at_commit
 SCRIPT = r"""
 import json, sys, time
 from pathlib import Path
-out, repeats, shards = Path(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3])
+out, repeats, shards, seeds = Path(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4])
 from lfjax.drivers.sharding import split_cpu_for_data_shards
 if shards > 1:
     split_cpu_for_data_shards([f"resume={out}"])
@@ -37,6 +39,9 @@ from lfjax.config import make_config
 from lfjax.drivers import driver
 from lfjax.io.policy import load_params
 cfg, _, params = load_params(out)
+if seeds:  # the first seeds of a run of seeds (a sweep's runs are points x seeds)
+    params = jax.tree.map(lambda x: x[:seeds], params)
+    cfg = make_config(cfg.to_dict(), num_seeds=seeds)
 s = driver.setup(make_config(cfg.to_dict(), data_shards=shards))
 host = driver.to_host(s.layout, driver.initial(s).state)
 c = driver.Carry(driver.from_host(s.layout, host._replace(params=jax.tree.map(np.asarray, params))), 0)
@@ -61,16 +66,22 @@ def main(argv=None) -> dict:
     ap.add_argument("--rounds", type=int, default=2)
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--one-device", action="store_true", help="also the first commit on data_shards=1")
+    ap.add_argument("--seeds", type=int, default=0, help="evaluate only the run's first N seeds (0: all)")
     ap.add_argument("--json", default="", help="also write the result here")
     a = ap.parse_args(argv)
     out = Path(a.out).resolve()
-    shards = json.loads((out / "config.json").read_text()).get("data_shards", 1)
+    run_cfg = json.loads((out / "config.json").read_text())
+    shards = run_cfg.get("data_shards", 1)
+    if a.seeds and (a.seeds > run_cfg.get("num_seeds", 1) or run_cfg.get("sweep")):
+        raise SystemExit(
+            f"--seeds {a.seeds}: takes the first of a run's {run_cfg.get('num_seeds', 1)} seeds (not a sweep's)"
+        )
     commits = a.commits.split(",")
     rows = [(c, shards) for c in commits] + ([(commits[0], 1)] if a.one_device and shards > 1 else [])
     got: dict[str, list] = {f"{c} on {n}": [] for c, n in rows}
     for rnd in range(a.rounds):
         for c, n in rows if rnd % 2 == 0 else rows[::-1]:
-            sha, res = at_commit(c, SCRIPT, [str(out), str(a.repeats), str(n)])
+            sha, res = at_commit(c, SCRIPT, [str(out), str(a.repeats), str(n), str(a.seeds)])
             got[f"{c} on {n}"].append(dict(res, commit=sha))
             print(f"round {rnd} {c} ({sha}) data_shards={n}: eval {statistics.median(res['eval_s']):.1f} s", flush=True)
     med = {k: statistics.median(t for r in v for t in r["eval_s"]) for k, v in got.items()}

@@ -76,21 +76,35 @@ def make_env(name: str, sticky_prob: float = 0.1, max_episode_steps: int = 0) ->
     )
 
 
+def on_host(spec: EnvSpec) -> bool:
+    """The env steps on the host (``gymnasium:<id>``, :mod:`lfjax.host_env`): its state is
+    a handle to all its envs at once, so they cannot be gathered or reordered in JAX."""
+    return spec.params is None and hasattr(spec.env, "step_batch")
+
+
+def _env_keys(key: jax.Array, num_envs: int) -> jax.Array:
+    """``[E]`` keys: ``key`` split, or ``key`` itself when it already is one per env."""
+    return key if key.ndim == 1 else jax.random.split(key, num_envs)
+
+
 def reset(spec: EnvSpec, key: jax.Array, num_envs: int):
-    """Vectorised reset: ``obs [E, D] float32``, batched env state (a handle for a host env)."""
-    if spec.params is None and hasattr(spec.env, "reset_batch"):  # gymnasium:<id>, lfjax.host_env
+    """Vectorised reset: ``obs [E, D] float32``, batched env state (a handle for a host env).
+
+    ``key``: one key, or one per env (``[E]``: each env's dice its own, whatever
+    the batch; a host env draws its envs' seeds from ``key`` and takes one only)."""
+    if on_host(spec):
         return spec.env.reset_batch(key, num_envs)
-    obs, state = jax.vmap(spec.env.reset, in_axes=(0, None))(jax.random.split(key, num_envs), spec.params)
+    obs, state = jax.vmap(spec.env.reset, in_axes=(0, None))(_env_keys(key, num_envs), spec.params)
     return obs.astype(jnp.float32), state
 
 
 def step(spec: EnvSpec, key: jax.Array, state, action: jax.Array):
-    """Vectorised step of ``E`` envs; returns gymnax 1.0's six-tuple."""
-    if spec.params is None and hasattr(spec.env, "step_batch"):  # gymnasium:<id>, lfjax.host_env
+    """Vectorised step of ``E`` envs; returns gymnax 1.0's six-tuple. ``key``: one, or one per env."""
+    if on_host(spec):
         return spec.env.step_batch(state, action)
     num_envs = action.shape[0]
     obs, state, reward, terminated, truncated, info = jax.vmap(spec.env.step, in_axes=(0, 0, 0, None))(
-        jax.random.split(key, num_envs), state, action, spec.params
+        _env_keys(key, num_envs), state, action, spec.params
     )
     return (
         obs.astype(jnp.float32),

@@ -185,12 +185,42 @@ def test_evaluation_heads_share_episodes():
     assert ev.returns.shape == ev.lengths.shape == (len(names), 3) and ev.greedy_returns.shape == (3,)
     np.testing.assert_array_equal(ev.returns[0], ev.returns[top])
     np.testing.assert_array_equal(ev.lengths[0], ev.lengths[top])
-    # each head is eval_head with the one key
-    ret, length, capped = jax.jit(functools.partial(rollout.eval_head, st))(params, st.act_weights, 0.5, key)
-    np.testing.assert_array_equal(ret, ev.returns[0])
-    np.testing.assert_array_equal(length, ev.lengths[0])
-    np.testing.assert_array_equal(capped, ev.capped[0])
-    assert (np.asarray(length) <= st.cfg.eval_max_steps).all()
+    assert (np.asarray(ev.lengths) <= st.cfg.eval_max_steps).all()
+
+
+def _pool(st, n, seed=3):
+    """``n`` episodes of ``st``'s acting head at its eval_epsilon, each on its own key."""
+    w = jnp.broadcast_to(st.act_weights, (n, st.agent.num_cells))
+    eps = jnp.full((n,), st.cfg.eval_epsilon, jnp.float32)
+    keys = jax.random.split(jax.random.key(seed), n)
+    return fresh(st).params, w, eps, keys
+
+
+def test_evaluation_pool_compacted_equals_uncompacted_equals_each_alone():
+    # CartPole near-random (eval_epsilon 0.5): episodes of many lengths, so the pool
+    # shrinks through its stages; the cap cuts the longest while others still play
+    cap = 20
+    st = static(eval_epsilon=0.5, eval_max_steps=cap)
+    params, w, eps, keys = _pool(st, 20)
+    play = jax.jit(functools.partial(rollout.play_episodes, st), static_argnums=4)
+    staged = play(params, w, eps, keys, rollout.eval_stages(20, smallest=2))
+    assert rollout.eval_stages(20, smallest=2) == (20, 10, 5, 3, 2)
+    whole = play(params, w, eps, keys, (20,))
+    for a, b in zip(staged, whole, strict=True):
+        np.testing.assert_array_equal(a, b)
+    ret, length, capped = (np.asarray(x) for x in staged)
+    alone = [play(params, w[i : i + 1], eps[i : i + 1], keys[i : i + 1], (1,)) for i in range(20)]
+    for i, (r, ln, c) in enumerate(alone):
+        assert (ret[i], length[i], capped[i]) == (float(r[0]), int(ln[0]), bool(c[0])), i
+    assert len(set(length.tolist())) > 4  # lengths of their own: the stages had work to do
+    assert (length <= cap).all() and (length[capped] == cap).all() and 0 < capped.sum() < 10
+
+
+def test_evaluation_pool_rejects_stages_that_drop_episodes():
+    st = static()
+    params, w, eps, keys = _pool(st, 4)
+    with pytest.raises(ValueError, match="must start at the 4 episodes"):
+        rollout.play_episodes(st, params, w, eps, keys, (3, 2))
 
 
 def test_reward_scale_scales_what_the_learner_sees_and_no_return():

@@ -444,6 +444,116 @@ def eval_head(static: Static, params, weights: jax.Array, epsilon: jax.Array, ke
     return c.ret, c.length, jnp.logical_not(c.done)
 
 
+# Smallest stage of an evaluation's pool (:func:`play_episodes`): below it a stage's
+# step costs about the same whatever its slots (the loop's own overhead), and each
+# stage is one more loop to compile.
+SMALLEST_EVAL_STAGE = 8
+
+
+def eval_stages(num_episodes: int, smallest: int = SMALLEST_EVAL_STAGE) -> tuple[int, ...]:
+    """The slots of each stage of :func:`play_episodes`: ``num_episodes``, then halved
+    (rounded up) while above ``smallest``."""
+    sizes = [num_episodes]
+    while sizes[-1] > smallest:
+        sizes.append(-(-sizes[-1] // 2))
+    return tuple(sizes)
+
+
+class EvalPool(NamedTuple):
+    """The episodes an evaluation stage plays, leaves ``[B, ...]`` over its B slots."""
+
+    episode: jax.Array  # [B] int32: which of the M episodes each slot plays
+    weights: jax.Array  # [B, C] that episode's head
+    epsilon: jax.Array  # [B]
+    key: jax.Array  # [B] that episode's own dice
+    env_state: Any
+    obs: jax.Array  # [B, D]
+    context: Any  # [B, ...]
+    ret: jax.Array  # [B] return so far (frozen once the episode ended)
+    length: jax.Array  # [B] int32
+    done: jax.Array  # [B]
+
+
+def play_episodes(static: Static, params, weights: jax.Array, epsilon: jax.Array, keys: jax.Array, stages=None):
+    """``M`` episodes, episode ``m`` epsilon-greedy at ``epsilon [M]`` on the head
+    ``weights [M, C]`` with the dice of ``keys [M]``, until all ended or one reached
+    ``eval_max_steps``: ``(returns [M], lengths [M], capped [M])``, capped where it
+    had not ended.
+
+    All start at once, and an ended episode's slot steps on (frozen) until the pool
+    is compacted: when no more than the next stage's slots (``stages``, default
+    :func:`eval_stages`) are still playing, those move to a loop of that many slots.
+    Playing all M to the end of the longest had ~4x the steps the episodes needed
+    (AD on Seaquest, 2026-12-24: mean length ~460, the longest of 448 ~1,900). Each
+    episode draws from its own key, so what it plays does not depend on the stages
+    or its slot (tested: compacted equals uncompacted, equals each episode alone).
+    Gymnax envs only: a host env's state cannot be reordered (:func:`eval_head`).
+    """
+    m = weights.shape[0]
+    chex.assert_shape(weights, (m, static.agent.num_cells))
+    chex.assert_shape(epsilon, (m,))
+    chex.assert_shape(keys, (m,))
+    stages = eval_stages(m) if stages is None else tuple(stages)
+    if stages[0] != m or any(b > a for a, b in zip(stages, stages[1:], strict=False)):
+        raise ValueError(f"stages={stages}: must start at the {m} episodes and not grow")
+    cap = static.cfg.eval_max_steps
+    k_reset = jax.vmap(jax.random.split)(keys)
+    obs, env_state = envs.reset(static.env, k_reset[:, 0], m)
+    pool = EvalPool(
+        episode=jnp.arange(m, dtype=jnp.int32),
+        weights=weights,
+        epsilon=epsilon,
+        key=k_reset[:, 1],
+        env_state=env_state,
+        obs=obs,
+        context=broadcast(static.agent.init_context(), m),
+        ret=jnp.zeros((m,), jnp.float32),
+        length=jnp.zeros((m,), jnp.int32),
+        done=jnp.zeros((m,), bool),
+    )
+
+    def body(p: EvalPool):
+        k = jax.vmap(lambda key: jax.random.split(key, 3))(p.key)
+        q, ctx_new = q_batch(static.agent, params, p.context, p.obs)
+        q_head = jnp.einsum("bca,bc->ba", q, p.weights)
+        a = jax.vmap(epsilon_greedy)(k[:, 1], q_head, p.epsilon)
+        obs, env_state, r, term, trunc, _ = envs.step(static.env, k[:, 2], p.env_state, a)
+        live = jnp.logical_not(p.done)
+        ended = term | trunc
+        return p._replace(
+            key=k[:, 0],
+            env_state=env_state,
+            obs=obs,
+            context=reset_where(ended, ctx_new),
+            ret=p.ret + jnp.where(live, r, 0.0),
+            length=p.length + live.astype(jnp.int32),
+            done=p.done | ended,
+        )
+
+    ret = jnp.zeros((m,), jnp.float32)
+    length = jnp.zeros((m,), jnp.int32)
+    done = jnp.zeros((m,), bool)
+    for i in range(len(stages)):
+        after = stages[i + 1] if i + 1 < len(stages) else 0
+
+        def cond(p: EvalPool, after=after):
+            # every playing episode has played every step: all their lengths are the max
+            return (jnp.sum(jnp.logical_not(p.done)) > after) & (jnp.max(p.length) < cap)
+
+        pool = jax.lax.while_loop(cond, body, pool)
+        # every slot's episode as it stands (a later stage overwrites those still playing)
+        ret, length, done = (
+            x.at[pool.episode].set(v)
+            for x, v in zip((ret, length, done), (pool.ret, pool.length, pool.done), strict=True)
+        )
+        if after:
+            # the playing first (stable: False sorts first); the cap stops every stage
+            # at once, so none still playing is dropped unless its values are written
+            keep = jnp.argsort(pool.done, stable=True)[:after]
+            pool = jax.tree.map(lambda x, keep=keep: x[keep], pool)
+    return ret, length, jnp.logical_not(done)
+
+
 def evaluate(static: Static, params, key: jax.Array) -> EvalResult:
     """``eval_episodes`` episodes per head at ``eval_epsilon`` (the reference's
     evaluate_policy), and the acting head greedy; same protocol as training."""
@@ -459,11 +569,20 @@ def evaluate(static: Static, params, key: jax.Array) -> EvalResult:
     # and one all-gather joins them; every shard playing all N was the same work twice.
     n_eval = static.cfg.eval_episodes
     n_local = -(-n_eval // static.cfg.data_shards)
+    key = local_key(static, key)
 
-    def one_head(w, e, k):
-        return eval_head(static, params, w, e, k, n_local)
+    if envs.on_host(static.env):
 
-    ret, length, capped = jax.vmap(one_head, in_axes=(0, 0, None))(ws, eps, local_key(static, key))
+        def one_head(w, e, k):
+            return eval_head(static, params, w, e, k, n_local)
+
+        ret, length, capped = jax.vmap(one_head, in_axes=(0, 0, None))(ws, eps, key)
+    else:
+        # every head's episodes in one pool, head-major; episode n of every head has the same key
+        n = jnp.arange((num_heads + 1) * n_local) % n_local
+        keys = jax.vmap(jax.random.fold_in, in_axes=(None, 0))(key, n)
+        played = play_episodes(static, params, jnp.repeat(ws, n_local, axis=0), jnp.repeat(eps, n_local), keys)
+        ret, length, capped = (x.reshape(num_heads + 1, n_local) for x in played)
     if sharded(static):
         every = gather_shards(static, (ret, length, capped.astype(jnp.int32)))  # [shards, heads + 1, n_local]
         ret, length, capped = (jnp.moveaxis(x, 0, 1).reshape(x.shape[1], -1)[:, :n_eval] for x in every)
