@@ -41,7 +41,7 @@ from lfjax.io.policy import load_params
 cfg, _, params = load_params(out)
 if seeds:  # the first seeds of a run of seeds (a sweep's runs are points x seeds)
     params = jax.tree.map(lambda x: x[:seeds], params)
-    cfg = make_config(cfg.to_dict(), num_seeds=seeds)
+    cfg = make_config(cfg.to_dict(), num_seeds=seeds, devices=0)
 s = driver.setup(make_config(cfg.to_dict(), data_shards=shards))
 host = driver.to_host(s.layout, driver.initial(s).state)
 c = driver.Carry(driver.from_host(s.layout, host._replace(params=jax.tree.map(np.asarray, params))), 0)
