@@ -186,6 +186,14 @@ def test_evaluation_heads_share_episodes():
     np.testing.assert_array_equal(ev.returns[0], ev.returns[top])
     np.testing.assert_array_equal(ev.lengths[0], ev.lengths[top])
     assert (np.asarray(ev.lengths) <= st.cfg.eval_max_steps).all()
+    # each head's episode n is the pool's episode on key n at that head's weights and
+    # epsilon; the greedy row is the acting head's at epsilon 0
+    keys = jax.vmap(jax.random.fold_in, in_axes=(None, 0))(key, jnp.arange(3))
+    play = jax.jit(functools.partial(rollout.play_episodes, st))
+    for w, e, want in [(st.heads[1], 0.5, ev.returns[1]), (st.act_weights, 0.0, ev.greedy_returns)]:
+        got, _, _ = play(params, jnp.broadcast_to(w, (3, st.agent.num_cells)), jnp.full((3,), e), keys)
+        np.testing.assert_array_equal(got, want)
+    assert not np.array_equal(ev.returns[0], ev.greedy_returns)  # epsilon 0.5 against 0: other episodes
 
 
 def _pool(st, n, seed=3):
