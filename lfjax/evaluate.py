@@ -51,7 +51,8 @@ def main(argv: list[str] | None = None) -> int:
         episodes = args.get("episodes", cfg.eval_episodes)
         epsilon = args.get("epsilon", cfg.eval_epsilon)
         seed = args.get("seed", 12345)
-        cfg = dataclasses.replace(cfg, eval_episodes=episodes, eval_epsilon=epsilon)
+        # one data shard: the run's shards were devices of its own process (lfjax.drivers.sharding)
+        cfg = dataclasses.replace(cfg, eval_episodes=episodes, eval_epsilon=epsilon, data_shards=1)
         trainer = make_trainer(cfg)
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
@@ -72,8 +73,7 @@ def main(argv: list[str] | None = None) -> int:
 def played_on(cfg, name: str):
     """The run's config with its policy played on env ``name``: its parameters read
     ``obs_dim`` entries and score ``num_actions`` actions, so ``name`` must have the
-    same (the sticky actions and episode cap stay the run's). One data shard: an
-    evaluation plays every episode on each shard anyway."""
+    same (the sticky actions and episode cap stay the run's)."""
     from lfjax.envs import make_env
 
     have = make_env(cfg.env, cfg.sticky_prob, cfg.max_episode_steps)
@@ -83,7 +83,7 @@ def played_on(cfg, name: str):
             f"env={name}: {new.obs_dim} observation entries and {new.num_actions} actions; "
             f"the run's policy (env={cfg.env}) reads {have.obs_dim} and scores {have.num_actions}"
         )
-    return dataclasses.replace(cfg, env=name, data_shards=1)
+    return dataclasses.replace(cfg, env=name)
 
 
 PALETTE = [

@@ -4,6 +4,7 @@ import csv
 import importlib.util
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -240,6 +241,20 @@ def test_evaluate_plays_the_saved_policy_on_another_env(smoke_run, capsys):
     result = json.loads(next(ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("{")))
     assert result["episodes"] == 2 and set(result["return_per_head"]) == {"act", "cell0", "cell1", "mean0-1"}
     assert len(result["return_per_head"]["act"]) == 2
+
+
+def test_evaluate_plays_a_run_trained_on_data_shards(smoke_run, tmp_path, capsys):
+    # the default run trains on 2 data shards (devices of its own process); its
+    # parameters are one set, and the evaluation plays them on one device
+    from lfjax import evaluate
+
+    out, _ = smoke_run
+    shutil.copytree(out / "checkpoint", tmp_path / "checkpoint")
+    cfg = json.loads((out / "config.json").read_text())
+    (tmp_path / "config.json").write_text(json.dumps(dict(cfg, data_shards=2)))
+    assert evaluate.main([f"out={tmp_path}", "episodes=2"]) == 0
+    result = json.loads(next(ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("{")))
+    assert len(result["return_per_head"]["act"]) == cfg["num_seeds"]
 
 
 def test_distill_fits_students_to_a_saved_run_and_plays_them(smoke_run, tmp_path, capsys):

@@ -444,10 +444,13 @@ def eval_head(static: Static, params, weights: jax.Array, epsilon: jax.Array, ke
     return c.ret, c.length, jnp.logical_not(c.done)
 
 
-# Smallest stage of an evaluation's pool (:func:`play_episodes`): below it a stage's
-# step costs about the same whatever its slots (the loop's own overhead), and each
-# stage is one more loop to compile.
-SMALLEST_EVAL_STAGE = 8
+# Smallest stage of an evaluation's pool (:func:`play_episodes`). Each stage is one
+# more loop to compile (~6 s each for AD on Seaquest here), and below ~32 slots a
+# stage saves little: on a Seaquest AD policy (448 episodes, 1 seed) the pool evaluated
+# in 10.9 s with stages down to 28 slots, 11.3 s down to 7 (7 loops, compile 47 s
+# against 23 s), 14.6 s quartering down to 7, 33.3 s unstaged
+# (benchmarks/results/2026-12-24-vm-eval-pool-seaquest-ad.json has the commands).
+SMALLEST_EVAL_STAGE = 32
 
 
 def eval_stages(num_episodes: int, smallest: int = SMALLEST_EVAL_STAGE) -> tuple[int, ...]:
