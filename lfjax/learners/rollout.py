@@ -449,7 +449,7 @@ def eval_head(static: Static, params, weights: jax.Array, epsilon: jax.Array, ke
 # stage saves little: on a Seaquest AD policy (448 episodes, 1 seed) the pool evaluated
 # in 10.9 s with stages down to 28 slots, 11.3 s down to 7 (7 loops, compile 47 s
 # against 23 s), 14.6 s quartering down to 7, 33.3 s unstaged
-# (benchmarks/results/2026-12-24-vm-eval-pool-seaquest-ad.json has the commands).
+# (benchmarks/NOTES.md, 40th session; benchmarks/results/2026-12-24-vm-eval-pool-*.json).
 SMALLEST_EVAL_STAGE = 32
 
 
