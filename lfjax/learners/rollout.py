@@ -400,6 +400,20 @@ class EvalCarry(NamedTuple):
     key: jax.Array
 
 
+def _stepped(c, env_state, obs, context, r, ended):
+    """An evaluation carry (:class:`EvalCarry`, :class:`EvalPool`) after its envs' step:
+    an ended episode's env runs on (auto-reset), its return and length frozen."""
+    live = jnp.logical_not(c.done)
+    return c._replace(
+        env_state=env_state,
+        obs=obs,
+        context=reset_where(ended, context),
+        ret=c.ret + jnp.where(live, r, 0.0),
+        length=c.length + live.astype(jnp.int32),
+        done=c.done | ended,
+    )
+
+
 def eval_head(static: Static, params, weights: jax.Array, epsilon: jax.Array, key: jax.Array, n_eval=None):
     """``n_eval`` (N; default ``eval_episodes``) episodes, one per env, epsilon-greedy on
     the head ``weights [C]``, until all ended or one reached ``eval_max_steps``:
@@ -427,18 +441,7 @@ def eval_head(static: Static, params, weights: jax.Array, epsilon: jax.Array, ke
         key, k_act, k_env = jax.random.split(c.key, 3)
         a, ctx_new = act(static, params, c.context, c.obs, weights, epsilon, k_act)
         obs, env_state, r, term, trunc, _ = envs.step(static.env, k_env, c.env_state, a)
-        live = jnp.logical_not(c.done)
-        ended = term | trunc
-        # an ended episode's env runs on (all N step together), its return and length frozen
-        return EvalCarry(
-            env_state=env_state,
-            obs=obs,
-            context=reset_where(ended, ctx_new),
-            ret=c.ret + jnp.where(live, r, 0.0),
-            length=c.length + live.astype(jnp.int32),
-            done=c.done | ended,
-            key=key,
-        )
+        return _stepped(c, env_state, obs, ctx_new, r, term | trunc)._replace(key=key)
 
     c = jax.lax.while_loop(cond, body, init)
     return c.ret, c.length, jnp.logical_not(c.done)
@@ -521,17 +524,7 @@ def play_episodes(static: Static, params, weights: jax.Array, epsilon: jax.Array
         q_head = jnp.einsum("bca,bc->ba", q, p.weights)
         a = jax.vmap(epsilon_greedy)(k[:, 1], q_head, p.epsilon)
         obs, env_state, r, term, trunc, _ = envs.step(static.env, k[:, 2], p.env_state, a)
-        live = jnp.logical_not(p.done)
-        ended = term | trunc
-        return p._replace(
-            key=k[:, 0],
-            env_state=env_state,
-            obs=obs,
-            context=reset_where(ended, ctx_new),
-            ret=p.ret + jnp.where(live, r, 0.0),
-            length=p.length + live.astype(jnp.int32),
-            done=p.done | ended,
-        )
+        return _stepped(p, env_state, obs, ctx_new, r, term | trunc)._replace(key=k[:, 0])
 
     ret = jnp.zeros((m,), jnp.float32)
     length = jnp.zeros((m,), jnp.int32)
