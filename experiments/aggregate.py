@@ -29,6 +29,11 @@ def _scores(x) -> np.ndarray:
     return a
 
 
+def cell_heads(names) -> list[str]:
+    """The ``cellN`` names among ``names`` (evaluation heads) in cell order: cell10 after cell9."""
+    return sorted((h for h in names if h.startswith("cell")), key=lambda h: int(h.removeprefix("cell")))
+
+
 def mean_se(x) -> tuple[float, float]:
     """Mean and standard error ``std(ddof=1) / sqrt(n)`` of per-seed scores ``[n]``."""
     a = _scores(x)

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from experiments import paper
-from experiments.aggregate import aggregate, curve_mean_se, difference, learning_curves, mean_se
+from experiments.aggregate import aggregate, cell_heads, curve_mean_se, difference, learning_curves, mean_se
 from experiments.definitions import (
     BUDGETS,
     EXPERIMENTS,
@@ -499,7 +499,7 @@ def claims_section(runs: dict, games, agents) -> list[str]:
                 waiting.append(f"upper cells ({g}, {agent})")
                 continue
             per_head = full.summary["eval_return_per_head"]
-            cells = sorted(h for h in per_head if h.startswith("cell"))
+            cells = cell_heads(per_head)
             top, bottom = np.array(per_head[cells[-1]]), np.array(per_head[cells[0]])
             d = difference(top - bottom, np.zeros_like(top))
             lines.append(

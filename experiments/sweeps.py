@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.aggregate import difference
+from experiments.aggregate import cell_heads, difference
 
 ROOT = Path(__file__).resolve().parent / "results"
 MD = Path(__file__).resolve().parent / "SWEEPS.md"
@@ -643,11 +643,6 @@ def _per_seed(summary: dict) -> dict[str, np.ndarray]:
     return out
 
 
-def _cells(scores: dict) -> list[str]:
-    """The ``cellN`` keys of ``scores`` in cell order (cell10 after cell9)."""
-    return sorted((k for k in scores if k.startswith("cell")), key=lambda h: int(h.removeprefix("cell")))
-
-
 def _ci(d) -> str:
     return f"{d.diff:+.2f} [{d.lo:.2f}, {d.hi:.2f}]"
 
@@ -661,10 +656,10 @@ def against_section(sweep: Sweep) -> list[str]:
     if not (ref_dir / "summary.json").is_file():
         return [f"Against `{sweep.against}`: not finished, no comparison.", ""]
     ref = _per_seed(json.loads((ref_dir / "summary.json").read_text()))
-    cells = _cells(ref)
+    cells = cell_heads(ref)
 
     def within(scores: dict) -> str:
-        own = _cells(scores)  # the run's own top cell: a run may have other layers than ``against``
+        own = cell_heads(scores)  # the run's own top cell: a run may have other layers than ``against``
         if len(own) < 2:
             return "-"
         return _ci(difference(scores[own[-1]] - scores["cell0"], np.zeros_like(scores["cell0"])))
@@ -692,7 +687,7 @@ def _cell_evals(summary: dict) -> str:
     """Mean over seeds of each cell's final evaluation alone (eps 0.05): which cell is best,
     whichever acted; "-" for one cell (its only head is the acting one)."""
     heads = summary.get("eval_return_per_head", {})
-    return " / ".join(f"{np.mean(heads[h]):.2f}" for h in _cells(heads)) or "-"
+    return " / ".join(f"{np.mean(heads[h]):.2f}" for h in cell_heads(heads)) or "-"
 
 
 def _last_q(out: Path, num_seeds: int) -> str:

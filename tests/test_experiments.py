@@ -13,7 +13,7 @@ import pytest
 
 from experiments import report
 from experiments import run as exprun
-from experiments.aggregate import aggregate, bootstrap_ci, curve_mean_se, iqm, learning_curves, mean_se
+from experiments.aggregate import aggregate, bootstrap_ci, cell_heads, curve_mean_se, iqm, learning_curves, mean_se
 from experiments.definitions import RunSpec, run_overrides, runs_of
 from lfjax.config import make_config
 from tests.helpers import cli_env
@@ -29,6 +29,12 @@ def test_mean_and_standard_error_by_hand():
     # sample sd = sqrt(((1.5^2 + 0.5^2) * 2) / 3) = sqrt(5/3); se = sd / 2
     assert math.isclose(se, math.sqrt(5 / 3) / 2)
     assert math.isnan(mean_se([7.0])[1])
+
+
+def test_cell_heads_in_cell_order():
+    heads = ["act", "cell10", "cell2", "mean0-1", "cell0", "cell9", "greedy"]
+    assert cell_heads(heads) == ["cell0", "cell2", "cell9", "cell10"]  # as strings cell10 sorts before cell2
+    assert cell_heads({"act": 1.0}) == []
 
 
 def test_iqm_by_hand():
