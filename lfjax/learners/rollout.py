@@ -450,8 +450,9 @@ def eval_head(static: Static, params, weights: jax.Array, epsilon: jax.Array, ke
 # Smallest stage of an evaluation's pool (:func:`play_episodes`). Each stage is one
 # more loop to compile (~6 s each for AD on Seaquest here), and below ~32 slots a
 # stage saves little: on a Seaquest AD policy (448 episodes, 1 seed) the pool evaluated
-# in 10.9 s with stages down to 28 slots, 11.3 s down to 7 (7 loops, compile 47 s
-# against 23 s), 14.6 s quartering down to 7, 33.3 s unstaged
+# in 10.9 s with stages halving down to 28 slots (5 loops, compile ~30 s), 11.3 s
+# down to 7 (7 loops, ~47 s), 14.6 s quartering down to 7 (4 loops, ~24 s), 33.3 s
+# unstaged (1 loop, ~7 s)
 # (benchmarks/NOTES.md, 40th session; benchmarks/results/2026-12-24-vm-eval-pool-*.json).
 SMALLEST_EVAL_STAGE = 32
 
