@@ -75,6 +75,7 @@ class RunRecord:
     wall_seconds: float = 0.0  # over all sittings
     diverged: str | None = None  # the divergence message, if the run diverged
     evals: list = field(default_factory=list)  # evals.csv rows (eval_every): every head along the run
+    staleness: dict | None = None  # staleness.json (experiments.staleness): a stored-context run's contexts measured
 
     @property
     def done(self) -> bool:
@@ -98,6 +99,8 @@ def load_run(path: Path, budget: str, game: str, variant: str) -> RunRecord | No
         from lfjax.io.store import read_evals
 
         rec.evals = read_evals(path / "evals.csv")
+    if (path / "staleness.json").is_file():
+        rec.staleness = json.loads((path / "staleness.json").read_text())
     if (path / "diverged.json").is_file():
         rec.diverged = json.loads((path / "diverged.json").read_text())["message"]
     if (path / "sittings.json").is_file():
@@ -558,11 +561,57 @@ def context_section(runs: dict, games) -> list[str]:
     if len(ages) == 1:
         lines += [
             "",
-            "The stored contexts are as old on every game here (one preset, one replay size), so this experiment "
-            "cannot say whether staleness predicts the gap; a sweep over `buffer_size` (or `train_every`) would.",
+            "The stored contexts are as old on every game here (one preset, one replay size), so age alone cannot "
+            "say whether staleness predicts the gap; how far the stored contexts have drifted from the current "
+            "network's can (below), and a sweep over `buffer_size` (or `train_every`) would.",
         ]
     if waiting:
         lines += ["", "Waiting for runs: " + "; ".join(f"{g} (ad, ad-burnin)" for g in waiting) + "."]
+    return lines + [""] + staleness_section(runs, games)
+
+
+def _per_cell(values) -> str:
+    return " / ".join(f"{v:.2f}" for v in values)
+
+
+def staleness_section(runs: dict, games) -> list[str]:
+    """The stored runs' contexts against the current network's (``staleness.json``, written by
+    :mod:`experiments.staleness` as a run finishes): mean over seeds of each run's windows."""
+    measured = [(g, runs[(g, "ad")].staleness) for g in games if runs.get((g, "ad")) and runs[(g, "ad")].staleness]
+    if not measured:
+        return []
+    ref, burn = measured[0][1]["reference_steps"], measured[0][1]["burn_in_steps"]
+    lines = [
+        f"How stale the stored contexts are, measured (`python -m experiments.staleness RUN_DIR`, on the stored "
+        f"run's final replay and parameters, {measured[0][1]['windows']} windows per seed drawn as the learner "
+        f"draws them): each sampled context against a {ref}-step burn-in of the current network (the reference), "
+        "as the relative distance ||h - h_ref|| / ||h_ref|| per cell (cell 0 first; the median over the "
+        f"windows), for the stored context and for the {burn}-step burn-in that `context=burn_in` uses instead; "
+        f"`half` is a {ref // 2}-step burn-in against the reference (near 0: the reference has forgotten its zero "
+        "start). Greedy: how often the acting head's action at s_t is the reference's. Newest / oldest: the "
+        "stored distance (its median, the mean over cells) in the newest and oldest quarter of the replay, with "
+        "their mean ages in updates. Means over seeds.",
+        "",
+        "| game | stored | burn-in | half | greedy stored / burn-in | stored: newest / oldest quarter |",
+        "|---|---|---|---|---|---|",
+    ]
+    for g, st in measured:
+        rs = st["runs"]
+
+        def mean(key, rs=rs):
+            return np.mean([r[key] for r in rs], axis=0)
+
+        def quarter(i, rs=rs):
+            return np.mean([np.mean(r["by_age"][i]["stored"]) for r in rs]), np.mean(
+                [r["by_age"][i]["age_updates"] for r in rs]
+            )
+
+        (new_d, new_age), (old_d, old_age) = quarter(0), quarter(-1)
+        lines.append(
+            f"| {_title(g)} | {_per_cell(mean('stored'))} | {_per_cell(mean('burn_in'))} | {_per_cell(mean('half'))} "
+            f"| {mean('agree_stored'):.1%} / {mean('agree_burn_in'):.1%} "
+            f"| {new_d:.2f} ({new_age:,.0f} updates) / {old_d:.2f} ({old_age:,.0f}) |"
+        )
     return lines + [""]
 
 

@@ -158,9 +158,30 @@ def run_one(spec: RunSpec, root: Path, progress: bool = True, devices: int = 1) 
         _record_sitting(out, started, None, finished=False)
         raise
     _record_sitting(out, started, summary["resumed_from_step"], finished=True)
+    if not _measured_staleness(out, cfg):
+        return summary  # its state stays, for python -m experiments.staleness
     # the replay-holding state is only for resuming; a finished run keeps its params
     (out / "checkpoint" / "state.msgpack").unlink(missing_ok=True)
     return summary
+
+
+def _measured_staleness(out: Path, cfg) -> bool:
+    """A finished context=stored replay run's stored contexts against its current
+    network's, while its replay is still there (``staleness.json``); False if that failed."""
+    from experiments import staleness
+
+    if staleness.why_not_measurable(cfg) is not None:
+        return True
+    try:
+        staleness.measure(out)
+    except Exception as e:  # the run is done either way: say so, and keep what measuring needs
+        print(
+            f"experiments: {out.name}: staleness not measured ({type(e).__name__}: {e}); "
+            f"its checkpoint/state.msgpack is kept for python -m experiments.staleness {out}",
+            flush=True,
+        )
+        return False
+    return True
 
 
 def parse_args(argv: list[str]) -> dict:

@@ -11,7 +11,7 @@ import sys
 import numpy as np
 import pytest
 
-from experiments import report
+from experiments import report, staleness
 from experiments import run as exprun
 from experiments.aggregate import aggregate, bootstrap_ci, cell_heads, curve_mean_se, iqm, learning_curves, mean_se
 from experiments.definitions import RunSpec, run_overrides, runs_of
@@ -212,6 +212,9 @@ def test_tiny_experiment_writes_csvs_figure_and_table(tiny_root, name):
         # the ablations evaluate every head along the run: 5 points, the last the final evaluation
         assert (d / "evals.csv").is_file() == bool(s.eval_points)
         assert not (d / "checkpoint" / "state.msgpack").exists()  # finished: no replay kept
+        # ... once a stored-context run's contexts were measured against its current network's
+        cfg = make_config(json.loads((d / "config.json").read_text()))
+        assert (d / "staleness.json").is_file() == (staleness.why_not_measurable(cfg) is None)
         assert f"| {s.name} | {n} |" in md  # a detailed table row with measured numbers
     assert (tiny_root / f"{name}-tiny.png").stat().st_size > 1000
     if name == "minatar":
