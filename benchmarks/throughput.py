@@ -601,10 +601,8 @@ def render_targets(res) -> list[str]:
     missed = list(dict.fromkeys(t["key"] for t in rows if not t["met"]))
     if missed:
         lines += ["", "What limits the missed ones:", ""]
-        lines += [
-            f"- {next(t['target'] for t in rows if t['key'] == k)}: {LIMITS.get(k, 'not profiled yet.')}"
-            for k in missed
-        ]
+        first_missed = {k: next(t["target"] for t in rows if t["key"] == k and not t["met"]) for k in missed}
+        lines += [f"- {first_missed[k]}: {LIMITS.get(k, 'not profiled yet.')}" for k in missed]
     return lines
 
 

@@ -76,6 +76,13 @@ def test_targets_are_judged_from_the_figures():
                 ratio=220 / 54,
             ),
             dict(
+                label="dqn_minatar paper settings, torch 1 thread",
+                anchor="dqn",
+                env_steps_per_s=1300.0,
+                anchor_env_steps_per_s=260.0,
+                ratio=1300 / 260,
+            ),
+            dict(
                 label="dqn_minatar paper settings, torch 2 threads",
                 anchor="dqn",
                 env_steps_per_s=600.0,
@@ -95,8 +102,12 @@ def test_targets_are_judged_from_the_figures():
     assert got["LF training >= 2x commit abc1234, cpu preset, seaquest"] == fresh
     assert got["ad reference settings at batch 32 >= 4x the anchor"][1] is True
     assert got["dqn_minatar paper settings, torch 2 threads >= 4x the anchor"][1] is False
+    assert got["dqn_minatar paper settings, torch 1 thread >= 4x the anchor"][1] is True
     md = "\n".join(render_targets(res))
     assert "What limits the missed ones" in md and "in a chain" in md
+    # each limit is given under a target it limits, not a met one of the same kind
+    assert "- dqn_minatar paper settings, torch 2 threads >= 4x the anchor: One env" in md
+    assert "- dqn_minatar paper settings, torch 1 thread" not in md
 
 
 def test_anchors_are_found_or_skipped_with_a_reason(tmp_path):
