@@ -49,6 +49,9 @@ def test_targets_are_judged_from_the_figures():
     def train(env, agent, lu, sps, **kw):
         return dict(env=env, agent=agent, layer_update=lu, env_steps_per_s=sps, **kw)
 
+    def anchor(label, kind, ours, theirs):
+        return dict(label=label, anchor=kind, env_steps_per_s=ours, anchor_env_steps_per_s=theirs, ratio=ours / theirs)
+
     res = dict(
         update_ratio_lf_over_dqn={
             "stored_vmap_batch32": 0.5,
@@ -68,27 +71,9 @@ def test_targets_are_judged_from_the_figures():
             train("seaquest", "dqn", "-", 1000.0),
         ],
         anchors=[
-            dict(
-                label="ad reference settings at batch 32",
-                anchor="ad",
-                env_steps_per_s=220.0,
-                anchor_env_steps_per_s=54.0,
-                ratio=220 / 54,
-            ),
-            dict(
-                label="dqn_minatar paper settings, torch 1 thread",
-                anchor="dqn",
-                env_steps_per_s=1300.0,
-                anchor_env_steps_per_s=260.0,
-                ratio=1300 / 260,
-            ),
-            dict(
-                label="dqn_minatar paper settings, torch 2 threads",
-                anchor="dqn",
-                env_steps_per_s=600.0,
-                anchor_env_steps_per_s=316.0,
-                ratio=600 / 316,
-            ),
+            anchor("ad reference settings at batch 32", "ad", 220.0, 54.0),
+            anchor("dqn_minatar paper settings, torch 1 thread", "dqn", 1300.0, 260.0),
+            anchor("dqn_minatar paper settings, torch 2 threads", "dqn", 600.0, 316.0),
         ],
     )
     got = {t["target"]: (t["measured"], t["met"]) for t in targets(res)}
