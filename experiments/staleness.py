@@ -54,6 +54,8 @@ def why_not_measurable(cfg) -> str | None:
 
 def _load(out: Path):
     """(config, trainer, real runs' params, buffer data as numpy, vector steps written)."""
+    if not (out / "config.json").is_file():
+        raise StalenessError(f"{out}: no config.json there (not an lfjax run directory)")
     cfg = make_config(json.loads((out / "config.json").read_text()))
     why = why_not_measurable(cfg)
     if why:

@@ -136,3 +136,5 @@ def test_runs_without_stored_contexts_are_refused(tmp_path):
     with pytest.raises(staleness.StalenessError, match="context=burn_in stores no context"):
         staleness.measure(out)
     assert staleness.main([str(out)]) == 2
+    assert staleness.main([str(tmp_path / "nowhere")]) == 2  # one line, not a traceback
+    assert staleness.main([str(out), "windows=0"]) == 2
