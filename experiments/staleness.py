@@ -25,6 +25,7 @@ from lfjax.agents.lf import net_spec
 from lfjax.agents.staleness import Drift, batch_drift
 from lfjax.config import ConfigError, make_config, run_shape
 from lfjax.hyper import run_grid
+from lfjax.io.policy import params_template
 from lfjax.io.store import atomic_write_text
 from lfjax.learners.trainer import make_trainer
 
@@ -66,9 +67,7 @@ def _load(out: Path):
     trainer = make_trainer(cfg)
     raw = serialization.msgpack_restore(path.read_bytes())["state"]
     n = run_grid(cfg).num_runs  # rows past n are the layout's padding
-    shapes = jax.eval_shape(jax.vmap(trainer.agent.init), jax.random.split(jax.random.key(0), n))
-    template = jax.tree.map(lambda s: np.zeros(s.shape, s.dtype), shapes)
-    params = serialization.from_state_dict(template, jax.tree.map(lambda x: x[:n], raw["params"]))
+    params = serialization.from_state_dict(params_template(trainer, n), jax.tree.map(lambda x: x[:n], raw["params"]))
     data = {k: np.asarray(raw["buffer_state"]["data"][k][:n]) for k in ("obs", "is_first", "context")}
     if data["is_first"].shape[2:] != (cfg.num_envs,):  # [runs, T, E] on one device per run
         raise StalenessError(f"{out}: its replay is laid out {data['is_first'].shape}, not [runs, T, {cfg.num_envs}]")
@@ -93,7 +92,10 @@ def windows(out: Path, count: int = WINDOWS, reference: int = REFERENCE_STEPS):
     """Per real run: its windows' :class:`Drift` (leaves ``[B, ...]``) and their ages in
     vector steps before the newest written; and the reference's steps: ``reference``, or
     half the replay's steps per env where that is fewer (a short run)."""
-    cfg, trainer, params, data, written = _load(out)
+    return _windows(out, *_load(out), count, reference)
+
+
+def _windows(out: Path, cfg, trainer, params, data, written, count: int, reference: int):
     capacity = data["obs"].shape[1]
     # a window's end needs `reference` steps before it in the replay: its oldest `reference`
     # steps are never an end (1.6% of the cpu preset's 6,250 per env); a short run's
@@ -169,8 +171,9 @@ def summarise(cfg, drifts: list[Drift], ages: list[np.ndarray], labels: list[dic
 def measure(out: Path, count: int = WINDOWS, reference: int = REFERENCE_STEPS) -> dict:
     """Measure ``out``'s stored contexts and write ``out/staleness.json``."""
     out = Path(out)
-    drifts, ages, reference = windows(out, count, reference)
-    cfg = make_config(json.loads((out / "config.json").read_text()))
+    loaded = _load(out)
+    cfg = loaded[0]
+    drifts, ages, reference = _windows(out, *loaded, count, reference)
     result = summarise(cfg, drifts, ages, run_grid(cfg).labels[: len(drifts)], reference)
     atomic_write_text(out / "staleness.json", json.dumps(result, indent=2))
     return result

@@ -38,6 +38,12 @@ def _read_run(out_dir: str | Path):
     return out, cfg, meta
 
 
+def params_template(trainer, num_runs: int):
+    """Zeros shaped as ``num_runs`` runs' parameters (leading axis), to restore a checkpoint into."""
+    shapes = jax.eval_shape(jax.vmap(trainer.agent.init), jax.random.split(jax.random.key(0), num_runs))
+    return jax.tree.map(lambda s: np.zeros(s.shape, s.dtype), shapes)
+
+
 def load_params(out_dir: str | Path):
     """(config, trainer, params with runs on the leading axis) of a finished run.
 
@@ -48,10 +54,7 @@ def load_params(out_dir: str | Path):
             f"checkpoint format_version={meta.get('format_version')}; this lfjax reads {FORMAT_VERSION}"
         )
     trainer = make_trainer(cfg)
-    num_runs = run_grid(cfg).num_runs
-    shapes = jax.eval_shape(jax.vmap(trainer.agent.init), jax.random.split(jax.random.key(0), num_runs))
-    template = jax.tree.map(lambda s: np.zeros(s.shape, s.dtype), shapes)
-    params = restore_msgpack(out / "checkpoint" / "params.msgpack", template)
+    params = restore_msgpack(out / "checkpoint" / "params.msgpack", params_template(trainer, run_grid(cfg).num_runs))
     return cfg, trainer, jax.tree.map(jnp.asarray, params)
 
 
