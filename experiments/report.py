@@ -29,7 +29,7 @@ from experiments.definitions import (
     runs_of,
     variant_learner,
 )
-from lfjax.config import wants_help
+from lfjax.config import make_config, run_shape, wants_help
 
 DEFAULT_ROOT = Path(__file__).resolve().parent / "results"
 PROTOCOL = (
@@ -521,14 +521,13 @@ def stored_context_age(config: dict) -> tuple[float, float]:
     """How old a sampled transition's stored context is once the replay is full, as (env
     steps, updates): the acting net wrote it that long before the update that reads it
     (:meth:`lfjax.kernels.replay.Buffer.mean_age`)."""
-    from lfjax.config import make_config, run_shape
     from lfjax.kernels.replay import make_buffer
 
     cfg = make_config(config)
     buf = make_buffer(cfg.buffer_size, cfg.num_envs, cfg.batch_size, 1)
     env_steps = buf.mean_age(buf.capacity) * cfg.num_envs
     shape = run_shape(cfg)
-    return env_steps, env_steps * shape.updates_per_block / shape.block_steps
+    return env_steps, env_steps * shape.updates_per_env_step
 
 
 def context_section(runs: dict, games) -> list[str]:

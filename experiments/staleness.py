@@ -139,8 +139,7 @@ def _means(d: Drift, keep: np.ndarray) -> dict:
 def summarise(cfg, drifts: list[Drift], ages: list[np.ndarray], labels: list[dict], reference: int) -> dict:
     """The JSON of :func:`measure`: per run the windows' means (the distances' medians,
     ``MEDIANS``), and the same by quarter of age, newest first."""
-    shape = run_shape(cfg)
-    per_step = shape.updates_per_block * cfg.num_envs / shape.block_steps  # updates per vector step
+    per_step = run_shape(cfg).updates_per_env_step * cfg.num_envs  # the replay's ages count vectorised steps
     runs = []
     for d, age, label in zip(drifts, ages, labels, strict=True):
         edges = np.quantile(age, np.linspace(0, 1, AGE_BINS + 1))

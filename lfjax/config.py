@@ -723,6 +723,11 @@ class RunShape:
     total_steps: int  # what actually runs: num_chunks * chunk_steps
     extra: dict = field(default_factory=dict)
 
+    @property
+    def updates_per_env_step(self) -> float:
+        """Updates per env step (not per vectorised step): what turns an age in env steps into updates."""
+        return self.updates_per_block / self.block_steps
+
 
 def run_shape(cfg: Config) -> RunShape:
     if cfg.learner == "pqn":
