@@ -84,6 +84,9 @@ class Difference(NamedTuple):
     def verdict(self) -> str:
         """A claim that ``a`` beats ``b``: supported when the interval is above 0,
         contradicted below it, else undecided by these seeds."""
+        # a run whose seeds ended no training episode has no return (NaN): nothing to judge, not undecided
+        if not np.isfinite(self.diff):
+            return "no returns to compare"
         if self.lo > 0:
             return "supported"
         if self.hi < 0:

@@ -497,6 +497,7 @@ def test_difference_and_its_verdict_by_hand():
     assert d.diff == 10.0 and 8.0 <= d.lo < 10.0 < d.hi <= 12.0 and d.verdict() == "supported"
     assert difference([0.0, 1.0, 2.0], [10.0, 11.0, 12.0]).verdict() == "not supported"
     assert difference([1.0, 2.0, 3.0, 4.0, 5.0], [0.0, 1.0, 2.0, 3.0, 4.0]).verdict() == "inconclusive at this budget"
+    assert difference([float("nan")] * 3, [1.0, 2.0, 3.0]).verdict() == "no returns to compare"
 
 
 def test_a_missing_runs_estimate_reads_its_own_games_runs_of_the_agent_first_and_names_them():
